@@ -91,10 +91,16 @@ def main(argv=None):
                                                args.first_init))
     if args.out:
       with open(args.out, "w") as f:
-        json.dump(dict(device=f"CPU ({platform.processor() or platform.machine()}), jax "
-                       f"{jax.__version__}, backend {jax.default_backend()}",
-                       variant=args.variant, results=results), f, indent=1)
+        json.dump(dict(device=_device_name(), variant=args.variant, results=results), f, indent=1)
   print(markdown(results))
+
+
+def _device_name() -> str:
+  """The accelerator (or CPU) the table was measured on, for the committed JSON."""
+  import jax
+  d = jax.devices()[0]
+  kind = d.device_kind if d.platform != "cpu" else f"CPU ({platform.processor() or platform.machine()})"
+  return f"{kind}, jax {jax.__version__}, backend {jax.default_backend()}"
 
 
 if __name__ == "__main__":
