@@ -56,6 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ddvla_jax._config_io import check_keys
 from ddvla_jax.masking import SCHEDULES, _check_choice, mask_ratio
 
 RANKINGS = ("max_confidence", "confidence_gap", "random")
@@ -116,10 +117,7 @@ class DecodeConfig:
 
   @classmethod
   def from_dict(cls, d: Mapping[str, Any]) -> "DecodeConfig":
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-      raise ValueError(f"DecodeConfig.from_dict: unknown keys {unknown}; expected a subset of {sorted(names)}")
+    check_keys(cls, d)
     return cls(**d)
 
 

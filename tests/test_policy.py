@@ -95,3 +95,14 @@ def test_serving_proprio_normalization_matches_training_pipeline():
   x = rng.normal(size=(16, 8)).astype(np.float32) * 2
   served = ActionTokenizer.from_stats(group["q01"], group["q99"], binary_dims=()).normalize(x)
   np.testing.assert_allclose(np.asarray(served), stats_lib.normalize(x, group), atol=1e-6)
+
+
+def test_vla_config_dict_round_trip_and_unknown_keys():
+  from ddvla_jax.models import vla as vla_lib
+  cfg = vla_lib.preset("tiny")
+  d = cfg.to_dict()
+  assert vla_lib.VLAConfig.from_dict(d) == cfg
+  with pytest.raises(ValueError, match=r"VLAConfig.from_dict: unknown keys \['horizn'\]"):
+    vla_lib.VLAConfig.from_dict({**d, "horizn": 4})
+  with pytest.raises(ValueError, match=r"LlamaConfig.from_dict: unknown keys \['hiden_size'\]"):
+    vla_lib.VLAConfig.from_dict({**d, "llm": {**d["llm"], "hiden_size": 8}})

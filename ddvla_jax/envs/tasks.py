@@ -135,12 +135,20 @@ def wp(ref, off, grip, carry=None, yaw=0.0, tol=0.012, speed=1.0, min_steps=0, m
 
 
 TRANSIT_Z = 0.30
+TALL = 0.05  # half height (the bottle; not the 0.04 object-suite boxes) from which place() lifts straight off the object first
 
 
-def pick(s: Suite, obj, lift_z=TRANSIT_Z, yaw=0.0):
+def pick(s: Suite, obj, lift_z=TRANSIT_Z, yaw=0.0, approach_z=None):
+  """Grasp obj from above and lift it to lift_z (absolute).
+
+  approach_z: first travel level at this absolute height to above the object
+  (after a drawer pull the straight diagonal path would sweep the fingers
+  through the open drawer and push it shut).
+  """
   h = s.body(obj).half_height
   dz = float(np.clip(h - 0.02, 0.0, 0.03))
-  return [
+  via = [] if approach_z is None else [wp((obj, obj, None), (0, 0, approach_z), -1, yaw=yaw, tol=0.03)]
+  return via + [
       wp(obj, (0, 0, h + 0.08), -1, yaw=yaw, tol=0.02),
       wp(obj, (0, 0, dz), -1, yaw=yaw, tol=0.007, speed=0.5),
       wp(obj, (0, 0, dz), 1, yaw=yaw, tol=1.0, min_steps=6),
@@ -158,10 +166,15 @@ def place(s: Suite, obj, ref, dx=0.0, dy=0.0, surface=None, drop=0.008, yaw=0.0,
   h = s.body(obj).half_height
   z = (s.top(ref) if surface is None else surface) + h
   via = [] if via_z is None else [wp((ref, ref, None), (dx, dy, via_z), 1, carry=obj, yaw=yaw, tol=0.03)]
+  # A tall object (the bottle) stands on a small support: rise straight up off
+  # it before the retreat, whose diagonal path would drag the open fingers
+  # across its top and tip it over.
+  clear = [wp(obj, (0, 0, h + 0.07), -1, yaw=yaw, tol=0.02, speed=0.5)] if h >= TALL else []
   return via + [
       wp(ref, (dx, dy, z + 0.07), 1, carry=obj, yaw=yaw, tol=0.015),
       wp(ref, (dx, dy, z + drop), 1, carry=obj, yaw=yaw, tol=0.007, speed=0.4),
       wp(ref, (dx, dy, z + drop), -1, carry=obj, yaw=yaw, tol=1.0, min_steps=5),
+  ] + clear + [
       wp((ref, ref, None), (dx, dy, retreat_z), -1, yaw=yaw, tol=0.03),
   ]
 
@@ -388,8 +401,8 @@ CHEESE_ON_PLATE_2 = ("rel", "cheese", "plate", (0.0, -0.05, 0.009), (0.07, 0.05,
 K = dict(
     mid_open=lambda s: pull_drawer("middle_drawer"),
     top_open=lambda s: pull_drawer("top_drawer"),
-    bowl_in_top=lambda s: pick(s, "bowl") + place(s, "bowl", "top_drawer", dx=0.01, surface=0.005),
-    cheese_in_top=lambda s: pick(s, "cheese") + place(s, "cheese", "top_drawer", dx=0.01, surface=0.005),
+    bowl_in_top=lambda s: pick(s, "bowl", approach_z=TRANSIT_Z) + place(s, "bowl", "top_drawer", dx=0.01, surface=0.005),
+    cheese_in_top=lambda s: pick(s, "cheese", approach_z=TRANSIT_Z) + place(s, "cheese", "top_drawer", dx=0.01, surface=0.005),
     plate_front=lambda s: push_plate_front_of_stove(),
     bowl_on_plate=lambda s: pick(s, "bowl") + place(s, "bowl", "plate"),
     bowl_on_stove=lambda s: pick(s, "bowl") + place(s, "bowl", "stove", dx=0.02, dy=0.02),

@@ -65,6 +65,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ddvla_jax._config_io import check_keys
+
 Array = jax.Array
 
 # Finite "minus infinity" for masked scores: a fully masked row becomes a
@@ -134,11 +136,7 @@ class LlamaConfig:
 
   @classmethod
   def from_dict(cls, d: dict) -> "LlamaConfig":
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-      raise ValueError(f"LlamaConfig.from_dict: unknown keys {unknown}; expected a subset of "
-                       f"{sorted(known)}")
+    check_keys(cls, d)
     return cls(**d)
 
   @classmethod

@@ -44,6 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ddvla_jax._config_io import check_keys
+
 KINDS = ("siglip", "dinov2")
 MLP_ACTS = ("gelu", "gelu_tanh")
 
@@ -138,10 +140,7 @@ class ViTConfig:
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> "ViTConfig":
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-      raise ValueError(f"ViTConfig.from_dict: unknown keys {unknown}")
+    check_keys(cls, d)
     return cls(**d)
 
 

@@ -30,6 +30,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ddvla_jax._config_io import check_keys
 from ddvla_jax import masking
 from ddvla_jax.models import llama as llama_lib
 from ddvla_jax.models import vit as vit_lib
@@ -96,10 +97,7 @@ class VLAConfig:
   @classmethod
   def from_dict(cls, d: dict) -> "VLAConfig":
     d = dict(d)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - known
-    if unknown:
-      raise ValueError(f"unknown VLAConfig fields {sorted(unknown)}; known: {sorted(known)}")
+    check_keys(cls, d)
     if "llm" not in d:
       raise ValueError("VLAConfig dict lacks the 'llm' field")
     d["llm"] = llama_lib.LlamaConfig.from_dict(d["llm"])
