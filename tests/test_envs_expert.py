@@ -38,3 +38,19 @@ def test_gripper_held_object_while_lifted(result):
   qpos = np.asarray(state.data.qpos)
   assert qpos[1, env._jadr["middle_drawer_joint"]] > 0.1
   assert qpos[2, env._jadr["knob_joint"]] > 0.6
+
+
+def test_long_drawer_tasks_regressions():
+  """Init states that failed before two expert fixes: the released bottle was
+  tipped by the retreat (bottle_rack_middle_drawer) and the cheese approach
+  swept the fingers through the open drawer and pushed it shut
+  (top_drawer_cheese)."""
+  env = suite_lib.Env("long", render=False)
+  a, b = env.task_id("bottle_rack_middle_drawer"), env.task_id("top_drawer_cheese")
+  tids = np.array([a, a, b, b, b], np.int32)
+  iids = np.array([5, 6, 3, 4, 7], np.int32)
+  state, _ = expert_lib.run_expert(env, tids, iids)
+  assert np.asarray(state.success).all(), np.asarray(state.success).tolist()
+  qpos, xpos = np.asarray(state.data.qpos), np.asarray(state.data.xpos)
+  assert (xpos[:2, env.body_id("bottle"), 2] > 0.08).all()  # upright on the rack (centre 0.09)
+  assert (qpos[2:, env._jadr["top_drawer_joint"]] > 0.12).all()  # still pulled out (~0.14)
