@@ -5,12 +5,14 @@
 # and decoding-order figure under $OUT.
 #
 #   OUT=/tmp/out SUITE=spatial STEPS=3000 EPISODES=20 bash benchmarks/mjx_train_eval.sh
+#   CONFIG=tiny STEPS=20 EPISODES=1 EVAL_ARGS="--tasks=0 --episodes_per_task=2" bash benchmarks/mjx_train_eval.sh  # CPU smoke
 set -euo pipefail
 OUT=${OUT:-/tmp/mjx_out}; SUITE=${SUITE:-spatial}; STEPS=${STEPS:-3000}; EPISODES=${EPISODES:-20}
-BATCH=${BATCH:-64}; WD=${WD:-/tmp/wd_small_$SUITE}
+CONFIG=${CONFIG:-small}
+BATCH=${BATCH:-64}; WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}
 mkdir -p "$OUT"
 t0=$(date +%s)
-python3 -m ddvla_jax.train --config=configs/libero.py:small --workdir="$WD" \
+python3 -m ddvla_jax.train --config=configs/libero.py:$CONFIG --workdir="$WD" \
   --config.data.suite="$SUITE" --config.data.in_memory=True --config.data.episodes_per_task="$EPISODES" \
   --config.train.steps="$STEPS" --config.optim.total_steps="$STEPS" --config.optim.warmup_steps=200 \
   --config.optim.learning_rate=3e-4 --config.train.batch_size="$BATCH" --config.model.dtype=bfloat16 \

@@ -101,6 +101,8 @@ def evaluate_suite(policy, suite: str, *, variant: Optional[str] = None, task_id
     raise EvalError(f"episodes_per_task must be in [1, {NUM_INITS}]; got {episodes_per_task}")
   tids = np.repeat(np.asarray(task_list, np.int32), episodes_per_task)
   iids = np.tile(np.arange(episodes_per_task, dtype=np.int32), len(task_list))
+  if max_steps is None:  # the suite's limit (LIBERO's), fixed on the host before jit
+    max_steps = int(np.max(env.max_steps(tids)))
   instructions = env.instructions(tids)
   rng = jax.random.key(seed)
   n_dev = jax.device_count()

@@ -129,3 +129,19 @@ def test_paraphrase_sets_distinct():
       assert len(t.paraphrases) >= 3
       assert len(set(t.paraphrases)) == len(t.paraphrases), t.paraphrases
       assert t.instruction not in t.paraphrases
+
+
+def test_jitted_rollout_takes_the_suite_step_limit(goal):
+  """rollout(max_steps=None) inside jit (ids traced) runs the suite's limit.
+
+  Traced with eval_shape only (no MJX compile): the scan length shows in the
+  frames' leading axis.
+  """
+  import jax
+  import jax.numpy as jnp
+  env = goal
+  policy = lambda obs, key: jnp.zeros((obs["proprio"].shape[0], 4, 7), jnp.float32)
+  fn = jax.jit(lambda t, i: suite_lib.rollout(env, policy, jax.random.key(0), t, i, chunk=4,
+                                              return_frames=True))
+  out = jax.eval_shape(fn, jnp.zeros((2,), jnp.int32), jnp.zeros((2,), jnp.int32))
+  assert out["frames"].shape[0] == int(env.max_steps(np.arange(env.num_tasks)).max()) == 300

@@ -402,7 +402,9 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   if not 1 <= replan <= chunk:
     raise ValueError(f"replan must be in [1, chunk={chunk}], got {replan}")
   if max_steps is None:
-    max_steps = int(np.max(env.max_steps(np.asarray(task_ids))))
+    # Under jit the ids are traced: take the longest limit of the suite's tasks.
+    ids = np.arange(env.num_tasks) if isinstance(task_ids, jax.core.Tracer) else np.asarray(task_ids)
+    max_steps = int(np.max(env.max_steps(ids)))
   state = env.reset(rng, task_ids, init_ids)
   B = state.task_ids.shape[0]
 
