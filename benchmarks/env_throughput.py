@@ -43,6 +43,8 @@ def parse_args(argv=None):
   p.add_argument("--mode", choices=("all", "env", "render"), default="all")
   p.add_argument("--suite", default="spatial")
   p.add_argument("--batch", type=int, nargs="+", default=[64, 512, 1024, 4096])
+  p.add_argument("--env-render", choices=("both", "on", "off"), default="both",
+                 help="--mode env: physics only (off), physics + both cameras (on), or both")
   p.add_argument("--res", type=int, default=128, help="square image size for both cameras")
   p.add_argument("--steps", type=int, default=50, help="control steps per timed env rollout")
   p.add_argument("--repeats", type=int, default=3, help="timed repetitions (median reported)")
@@ -109,7 +111,8 @@ def bench_env(args):
   import jax
   import jax.numpy as jnp
   rows = []
-  for render in ((True,) if args.tiny else (False, True)):  # tiny: one (slow) env compile
+  modes = {"both": (False, True), "on": (True,), "off": (False,)}[args.env_render]
+  for render in ((True,) if args.tiny else modes):  # tiny: one (slow) env compile
     try:
       env, kw = _make_env(args.suite, render, args.res)
     except Exception as e:  # noqa: BLE001 - report and go on

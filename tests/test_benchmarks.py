@@ -216,3 +216,18 @@ def test_decode_latency_tiny_report(tmp_path):
   for r in rows:
     assert r["ms_median"] > 0 and r["passes"] >= 1
   assert "(a) diffusion T=12" in (tmp_path / "decode.md").read_text()
+
+
+@pytest.mark.slow
+def test_env_throughput_tiny_report(tmp_path):
+  """--tiny: one rendered MJX env compile (~1 min on CPU) and the renderer microbenchmark."""
+  from benchmarks import env_throughput
+  out = tmp_path / "e.json"
+  r = env_throughput.main(["--tiny", "--out", str(out)])
+  saved = json.loads(out.read_text())
+  assert saved["device"] == r["device"] and saved["anchor"]["env_steps_per_s"] == 35000
+  (row,) = saved["env"]
+  assert "error" not in row, row
+  assert row["render"] and row["cameras"] == 2 and row["batch"] == 4 and _positive(row["steps_per_s"])
+  assert all(_positive(x["ms"]) for x in saved["render"]["rows"]), saved["render"]["rows"]
+  assert saved["render"]["mjx_ray_baseline"]["pixel_id_agreement"] > 0.99
