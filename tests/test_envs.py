@@ -145,3 +145,15 @@ def test_jitted_rollout_takes_the_suite_step_limit(goal):
                                               return_frames=True))
   out = jax.eval_shape(fn, jnp.zeros((2,), jnp.int32), jnp.zeros((2,), jnp.int32))
   assert out["frames"].shape[0] == int(env.max_steps(np.arange(env.num_tasks)).max()) == 300
+
+
+def test_pick_centres_tightly_only_over_objects_nearly_as_wide_as_the_gripper():
+  """The vision variant's enlarged bowls get a 5 mm hover tolerance; base plans keep 2 cm."""
+  for name in ("spatial", "goal"):
+    base = tasks_lib.get_suite(name)
+    vis = tasks_lib.apply_vision(base)
+    obj = "bowl_a" if name == "spatial" else "bowl"
+    hover = lambda s: tasks_lib.pick(s, obj)[0]["tol"]
+    assert hover(base) == 0.02 and hover(vis) == 0.005
+    base_tols = {w["tol"] for t in base.tasks for w in t.plan(base)}
+    assert 0.005 not in base_tols

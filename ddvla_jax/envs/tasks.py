@@ -24,6 +24,7 @@ from typing import Callable
 
 import numpy as np
 
+from ddvla_jax.envs import robot
 from ddvla_jax.envs.scene import Body, Geom
 
 NUM_INITS = 50
@@ -147,9 +148,14 @@ def pick(s: Suite, obj, lift_z=TRANSIT_Z, yaw=0.0, approach_z=None):
   """
   h = s.body(obj).half_height
   dz = float(np.clip(h - 0.02, 0.0, 0.03))
+  # An object nearly as wide as the open gripper (the vision variant's enlarged bowls)
+  # leaves the fingers < 8 mm of play: centre tightly over it before descending, or a
+  # finger lands on its rim.
+  play = robot.FINGER_OPEN - s.body(obj).geoms[0].size[1]
+  hover_tol = 0.005 if play < 0.008 else 0.02
   via = [] if approach_z is None else [wp((obj, obj, None), (0, 0, approach_z), -1, yaw=yaw, tol=0.03)]
   return via + [
-      wp(obj, (0, 0, h + 0.08), -1, yaw=yaw, tol=0.02),
+      wp(obj, (0, 0, h + 0.08), -1, yaw=yaw, tol=hover_tol),
       wp(obj, (0, 0, dz), -1, yaw=yaw, tol=0.007, speed=0.5),
       wp(obj, (0, 0, dz), 1, yaw=yaw, tol=1.0, min_steps=6),
       wp((obj, obj, None), (0, 0, lift_z), 1, yaw=yaw, tol=0.03),
