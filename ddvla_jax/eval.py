@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ddvla_jax._device import device_name
+
 SUITES = ("spatial", "object", "goal", "long")
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir (meta/ + checkpoints/).")
@@ -73,11 +75,6 @@ def decode_overrides() -> Dict[str, Any]:
     if flag.value is not None:
       out[key] = flag.value
   return out
-
-
-def _device_name() -> str:
-  d = jax.devices()[0]
-  return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
 def evaluate_suite(policy, suite: str, *, variant: Optional[str] = None, task_ids: Optional[Sequence[int]] = None,
@@ -139,7 +136,7 @@ def evaluate_suite(policy, suite: str, *, variant: Optional[str] = None, task_id
   dec = dict(policy.decode_config.to_dict(), decoder=policy.decoder, attention=policy.attention)
   result = {"suite": suite, "variant": variant, "tasks": tasks, "success_rate": float(success.mean()),
             "episodes": int(len(success)), "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))},
-            "decoder": dec, "checkpoint_step": policy.step, "device": _device_name(), "num_devices": n_dev,
+            "decoder": dec, "checkpoint_step": policy.step, "device": device_name(), "num_devices": n_dev,
             "wall_time_s": wall, "compile_time_s": compile_s, "date": datetime.date.today().isoformat()}
   if out_dir:
     os.makedirs(out_dir, exist_ok=True)

@@ -38,6 +38,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from ddvla_jax._device import device_name
 from ddvla_jax.envs import libero as libero_env
 
 RESULT_KEYS = ("suite", "tasks", "success_rate", "episodes", "seeds", "decoder", "checkpoint_step", "device",
@@ -274,9 +275,7 @@ def _make_units(task_ids, episodes, workers):
 # ------------------------------------------------------------------ results
 def _device_string(workers: int) -> str:
   try:
-    import jax
-    d = jax.devices()[0]
-    jdev = f"{d.platform}:{getattr(d, 'device_kind', '')}"
+    jdev = device_name()
   except Exception:  # noqa: BLE001
     jdev = "unknown"
   return (f"LIBERO on CPU ({os.cpu_count()} cores, {workers} worker(s), MUJOCO_GL={os.environ.get('MUJOCO_GL')}); "

@@ -44,11 +44,20 @@ class TrainingError(RuntimeError):
 
 # ---------------------------------------------------------------------- data
 
-def _mjx_demo_dir(cfg) -> str:
+def _demo_seed(cfg) -> int:
+  """MJX demo init-state seed (data.demo_seed, default 1), never the seed-0
+  tables the evaluation uses, so a policy is never scored on its own demos."""
+  seed = int(cfg.data.get("demo_seed", 1))
+  if seed == 0:
+    raise TrainingError("data.demo_seed=0 would train on the evaluation init states; use another seed")
+  return seed
+
+
+def _mjx_demo_dir(cfg, demo_seed: int) -> str:
   root = cfg.data.cache_dir or os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")),
                                             "ddvla_jax", "mjx_demos")
   return os.path.join(root, f"{cfg.data.suite}_ep{cfg.data.episodes_per_task}_px{cfg.data.render_size}"
-                            f"_s{cfg.data.get('demo_seed', 1)}")
+                            f"_s{demo_seed}")
 
 
 def resolve_data(cfg):
@@ -67,16 +76,12 @@ def resolve_data(cfg):
   if cfg.data.source != "mjx":
     raise TrainingError(f"data.source={cfg.data.source!r} is not one of ('mjx', 'rlds')")
   from ddvla_jax.envs import generate  # the env package is only needed for MJX data
-  # Demo init states come from data.demo_seed (default 1), never the seed-0
-  # tables the evaluation uses, so a policy is never scored on its own demos.
-  demo_seed = int(cfg.data.get("demo_seed", 1))
-  if demo_seed == 0:
-    raise TrainingError("data.demo_seed=0 would train on the evaluation init states; use another seed")
+  demo_seed = _demo_seed(cfg)
   gen = lambda: generate.generate_episodes(cfg.data.suite, cfg.data.episodes_per_task, demo_seed,
                                            cfg.data.render_size, progress=jax.process_index() == 0)
   if cfg.data.get("in_memory", False):
     return gen()
-  out = _mjx_demo_dir(cfg)
+  out = _mjx_demo_dir(cfg, demo_seed)
   done = os.path.join(out, "COMPLETE")
   if jax.process_index() == 0 and not os.path.exists(done):
     from ddvla_jax.data import rlds

@@ -10,10 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 
 import numpy as np
+
+from ddvla_jax._device import device_name
 
 
 def evaluate(suite: str, variant: str | None = None, inits: int = 50, tasks=None,
@@ -91,16 +92,8 @@ def main(argv=None):
                                                args.first_init))
     if args.out:
       with open(args.out, "w") as f:
-        json.dump(dict(device=_device_name(), variant=args.variant, results=results), f, indent=1)
+        json.dump(dict(device=f"{device_name()}, jax {jax.__version__}", variant=args.variant, results=results), f, indent=1)
   print(markdown(results))
-
-
-def _device_name() -> str:
-  """The accelerator (or CPU) the table was measured on, for the committed JSON."""
-  import jax
-  d = jax.devices()[0]
-  kind = d.device_kind if d.platform != "cpu" else f"CPU ({platform.processor() or platform.machine()})"
-  return f"{kind}, jax {jax.__version__}, backend {jax.default_backend()}"
 
 
 if __name__ == "__main__":

@@ -136,7 +136,9 @@ def wp(ref, off, grip, carry=None, yaw=0.0, tol=0.012, speed=1.0, min_steps=0, m
 
 
 TRANSIT_Z = 0.30
-TALL = 0.05  # half height (the bottle; not the 0.04 object-suite boxes) from which place() lifts straight off the object first
+# Half height from which place() lifts straight off the object before retreating:
+# the bottle (0.06), not the 0.04 object-suite boxes.
+TALL = 0.05
 
 
 def pick(s: Suite, obj, lift_z=TRANSIT_Z, yaw=0.0, approach_z=None):
@@ -146,12 +148,13 @@ def pick(s: Suite, obj, lift_z=TRANSIT_Z, yaw=0.0, approach_z=None):
   (after a drawer pull the straight diagonal path would sweep the fingers
   through the open drawer and push it shut).
   """
-  h = s.body(obj).half_height
+  body = s.body(obj)
+  h = body.half_height
   dz = float(np.clip(h - 0.02, 0.0, 0.03))
   # An object nearly as wide as the open gripper (the vision variant's enlarged bowls)
   # leaves the fingers < 8 mm of play: centre tightly over it before descending, or a
-  # finger lands on its rim.
-  play = robot.FINGER_OPEN - s.body(obj).geoms[0].size[1]
+  # finger lands on its rim. (The fingers close along the body's y half-size at yaw 0.)
+  play = robot.FINGER_OPEN - body.geoms[0].size[1]
   hover_tol = 0.005 if play < 0.008 else 0.02
   via = [] if approach_z is None else [wp((obj, obj, None), (0, 0, approach_z), -1, yaw=yaw, tol=0.03)]
   return via + [
