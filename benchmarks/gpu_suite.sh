@@ -32,9 +32,9 @@ step() {  # step SECONDS NAME CMD...: run with a timeout, log to $OUT/NAME.log, 
 case "$PART" in
   env)
     E="python3 benchmarks/env_throughput.py --mode env --steps 50 --repeats 3"
-    step 300 env_render $E --env-render on --batch 64 4096 1024 512 --out "$OUT/env_render.json"
-    step 180 env_physics $E --env-render off --batch 64 4096 1024 512 --out "$OUT/env_physics.json"
-    step 90 render_micro python3 benchmarks/env_throughput.py --mode render --batch 512 4096 \
+    step 280 env_render $E --env-render on --batch 64 4096 1024 512 --out "$OUT/env_render.json"
+    step 170 env_physics $E --env-render off --batch 64 4096 1024 512 --out "$OUT/env_physics.json"
+    step 80 render_micro python3 benchmarks/env_throughput.py --mode render --batch 512 4096 \
       --variants unrolled major --out "$OUT/render.json" ;;
   train_eval)
     OUT="$OUT" SUITE=${SUITE:-spatial} STEPS=${STEPS:-2000} EPISODES=${EPISODES:-20} \

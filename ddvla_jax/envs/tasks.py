@@ -203,7 +203,11 @@ def pull_drawer(drawer, dist=0.15):
   ]
 
 
-def turn_knob(angle=1.0):
+def turn_knob(angle=1.6):
+  # The knob lags the wrist (finger slip on its 16 mm-thick handle and the hinge's
+  # damping): a 1.0 rad wrist turn left it at 0.63 rad in the base scene and 0.54-0.63
+  # on the mirrored (layout) side, against the 0.6 success threshold. 1.6 rad leaves
+  # 0.80 (base) and 0.67-0.82 (layout), measured on goal/turn_on_stove inits 0-9.
   return [
       wp("knob", (0, 0, 0.08), -1, tol=0.015),
       wp("knob", (0, 0, 0.002), -1, tol=0.006, speed=0.4),
