@@ -207,9 +207,9 @@ def random_params(abstract: Any, seed: int = 0, *, std: float = 0.02, out_shardi
   `abstract`: a tree of `jax.ShapeDtypeStruct` (e.g. `jax.eval_shape` of an
   unboxed init). Default (`host=None`): trees under 1 GiB are drawn with numpy
   and `device_put` (no compile at all: CPU smoke runs), larger ones on the
-  device inside one jit that draws each group of same-shape leaves (the L
-  layers of a transformer) with a single RNG call, in the leaf's own dtype, so
-  a 7B bf16 tree never exists on the host. `out_shardings` places the result.
+  device, leaf by leaf, by one compiled draw per distinct leaf shape (the L
+  layers of a transformer share it), in the leaf's own dtype, so a 7B bf16
+  tree never exists on the host. `out_shardings` places the result.
   """
   flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
   if host is None:
@@ -235,25 +235,34 @@ def random_params(abstract: Any, seed: int = 0, *, std: float = 0.02, out_shardi
     return jax.block_until_ready(jax.device_put(tree, out_shardings) if out_shardings is not None
                                  else jax.device_put(tree))
 
-  groups: Dict[Tuple[Tuple[int, ...], str], List[int]] = {}
-  for i, (_, x) in enumerate(flat):
-    if len(x.shape) >= 2:
-      groups.setdefault((tuple(x.shape), np.dtype(x.dtype).name), []).append(i)
+  # One small jitted draw per distinct (shape, dtype, sharding), called once per leaf with
+  # its own folded key. A single jit that drew the whole 7B tree (stacked same-shape
+  # groups sliced into ~300 outputs) sat in XLA's GPU compiler for over 2 minutes on an
+  # H200; a handful of one-output programs compile in about a second each.
+  shard_leaves = (jax.tree_util.tree_leaves(out_shardings, is_leaf=lambda x: isinstance(x, jax.sharding.Sharding))
+                  if out_shardings is not None else [None] * len(flat))
+  if isinstance(out_shardings, jax.sharding.Sharding):
+    shard_leaves = [out_shardings] * len(flat)
+  if len(shard_leaves) != len(flat):
+    raise ValueError(f"random_params: out_shardings has {len(shard_leaves)} leaves, the param tree {len(flat)}")
+  draws: Dict[Tuple[Any, ...], Any] = {}
 
-  def build(key):
-    out: List[Any] = [None] * len(flat)
-    for g, ((shape, dtype), idx) in enumerate(groups.items()):
-      draw = std * jax.random.normal(jax.random.fold_in(key, g), (len(idx),) + shape, dtype)
-      for j, i in enumerate(idx):
-        out[i] = draw[j]
-    for i, (path, x) in enumerate(flat):
-      if out[i] is None:
-        out[i] = jax.numpy.full(x.shape, 1.0 if is_gain(path) else 0.0, x.dtype)
-    return jax.tree_util.tree_unflatten(treedef, out)
+  def draw_fn(shape, dtype, sh, gain):
+    key_ = (shape, np.dtype(dtype).name, sh, gain)
+    if key_ not in draws:
+      kw = {} if sh is None else {"out_shardings": sh}
+      if len(shape) >= 2:
+        f = lambda k: std * jax.random.normal(k, shape, dtype)
+      else:
+        f = lambda k: jax.numpy.full(shape, 1.0 if gain else 0.0, dtype)
+      draws[key_] = jax.jit(f, **kw)
+    return draws[key_]
 
-  kwargs = {} if out_shardings is None else {"out_shardings": out_shardings}
   # The rbg generator is one XLA op per draw: quick to compile on every backend.
-  return jax.block_until_ready(jax.jit(build, **kwargs)(jax.random.key(seed, impl="rbg")))
+  key = jax.random.key(seed, impl="rbg")
+  leaves = [draw_fn(tuple(x.shape), x.dtype, sh, len(x.shape) < 2 and is_gain(path))(jax.random.fold_in(key, i))
+            for i, ((path, x), sh) in enumerate(zip(flat, shard_leaves))]
+  return jax.block_until_ready(jax.tree_util.tree_unflatten(treedef, leaves))
 
 
 def tree_bytes(tree: Any) -> int:

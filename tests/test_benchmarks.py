@@ -124,6 +124,16 @@ def test_random_params(host):
   assert not np.array_equal(np.asarray(p["layers"][0]["w"]), np.asarray(p["layers"][1]["w"]))
   again = common.random_params(abstract, seed=3, std=0.5, host=host)
   assert np.array_equal(np.asarray(again["dense"]["kernel"]), np.asarray(p["dense"]["kernel"]))
+  # out_shardings: one sharding for every leaf, or a tree of them; a tree of the wrong size is refused.
+  sh = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  placed = common.random_params(abstract, seed=3, std=0.5, host=host, out_shardings=sh)
+  assert np.array_equal(np.asarray(placed["dense"]["kernel"]), np.asarray(p["dense"]["kernel"]))
+  tree_sh = jax.tree.map(lambda _: sh, abstract)
+  assert all(x.sharding == sh for x in jax.tree.leaves(
+      common.random_params(abstract, seed=3, host=host, out_shardings=tree_sh)))
+  if not host:
+    with pytest.raises(ValueError, match="out_shardings has 1 leaves"):
+      common.random_params(abstract, seed=3, host=host, out_shardings={"dense": sh})
 
 
 def test_device_specs_and_overrides():
