@@ -53,9 +53,9 @@ case "$PART" in
       --out "$OUT/decode_latency.json" --md "$OUT/decode_latency.md"
   ;;&
   latency|policy)
-    step 170 policy python3 benchmarks/policy_latency.py --variants dd_cache,parallel,ar --views 2 --batches 1 \
+    step 240 policy python3 benchmarks/policy_latency.py --variants dd_cache,parallel,ar --views 2 --batches 1 \
       --out "$OUT/policy_latency.json" --md "$OUT/policy_latency.md"
-    step 70 train python3 benchmarks/train_throughput.py --configs small \
+    step 150 train python3 benchmarks/train_throughput.py --configs small \
       --out "$OUT/train_throughput.json" --md "$OUT/train_throughput.md" ;;
   expert)
     for s in long goal spatial object; do
