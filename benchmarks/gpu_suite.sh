@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# The pending accelerator measurements, one part per device call (each fits a
-# 10-minute command limit), results under $OUT (default /tmp/gpu_out):
+# The accelerator measurements, one part per device call (each but `latency` fits
+# a 10-minute command limit), results under $OUT (default /tmp/gpu_out):
 #
 #   bash benchmarks/gpu_suite.sh env         # env_throughput: rendered + physics-only, B in {64,512,1024,4096}
 #   bash benchmarks/gpu_suite.sh train_eval  # small trained on MJX spatial demos + full-suite eval (mjx_train_eval.sh)
-#   bash benchmarks/gpu_suite.sh latency     # 7B-shaped decode + full-policy latency, train throughput (small)
-#   bash benchmarks/gpu_suite.sh decode      # latency's first half (decode only), for a short call
-#   bash benchmarks/gpu_suite.sh policy      # latency's second half (policy latency + train throughput)
+#   bash benchmarks/gpu_suite.sh latency     # decode + policy below in one go (up to ~12 min: over one call's limit)
+#   bash benchmarks/gpu_suite.sh decode      # 7B-shaped decode latency per chunk (~6 min)
+#   bash benchmarks/gpu_suite.sh policy      # full-policy latency at openvla_7b shapes + train throughput (small) (~7 min)
 #   bash benchmarks/gpu_suite.sh expert      # expert table, all 50 inits of all 40 tasks
 #
 # On the GPU image MuJoCo/MJX/ml-collections come from wheels carried in .whl/
