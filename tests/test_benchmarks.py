@@ -241,3 +241,40 @@ def test_env_throughput_tiny_report(tmp_path):
   assert row["render"] and row["cameras"] == 2 and row["batch"] == 4 and _positive(row["steps_per_s"])
   assert all(_positive(x["ms"]) for x in saved["render"]["rows"]), saved["render"]["rows"]
   assert saved["render"]["mjx_ray_baseline"]["pixel_id_agreement"] > 0.99
+
+
+def _gpu_suite(part, tmp_path):
+  """Runs benchmarks/gpu_suite.sh PART with `python3` replaced by a logger; returns (rc, logged argv lines)."""
+  import subprocess
+  shim = tmp_path / "bin"
+  shim.mkdir(exist_ok=True)
+  log = tmp_path / "calls.txt"
+  (shim / "python3").write_text(f'#!/bin/sh\necho "$*" >> {log}\n')
+  (shim / "python3").chmod(0o755)
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"))
+  # Run from a copy-free cwd without .whl so nothing is pip-installed.
+  r = subprocess.run(["bash", os.path.join(root, "benchmarks", "gpu_suite.sh"), part], cwd=tmp_path, env=env,
+                     capture_output=True, text=True, timeout=60)
+  calls = log.read_text().splitlines() if log.exists() else []
+  return r, calls
+
+
+def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
+  r, _ = _gpu_suite("nonsense", tmp_path)
+  assert r.returncode == 2 and "unknown part nonsense" in r.stdout
+  r, calls = _gpu_suite("decode", tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert [c.split()[0] for c in calls] == ["benchmarks/decode_latency.py"] * 2
+  assert all("--compile-cache" in c for c in calls)  # set in the shared latency clause
+  (tmp_path / "calls.txt").unlink()
+  r, calls = _gpu_suite("policy", tmp_path)
+  assert [c.split()[0] for c in calls] == ["benchmarks/policy_latency.py", "benchmarks/train_throughput.py"]
+  (tmp_path / "calls.txt").unlink()
+  r, calls = _gpu_suite("latency", tmp_path)
+  assert [c.split()[0] for c in calls] == ["benchmarks/decode_latency.py"] * 2 + [
+      "benchmarks/policy_latency.py", "benchmarks/train_throughput.py"]
+  (tmp_path / "calls.txt").unlink()
+  r, calls = _gpu_suite("env", tmp_path)
+  assert [c.split()[0] for c in calls] == ["benchmarks/env_throughput.py"] * 3
+  assert "--env-render on" in calls[0] and "--env-render off" in calls[1] and "--mode render" in calls[2]
