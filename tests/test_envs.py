@@ -100,6 +100,25 @@ def test_vision_variant_changes_only_listed_geoms(goal):
   assert goal.instructions(range(10)) == vis.instructions(range(10))
 
 
+def test_vision_success_bands_follow_the_rescaled_sizes():
+  """An object resting on a rescaled support (or rescaled itself) sits higher; the band moves with it."""
+  base = tasks_lib.get_suite("goal")
+  vis = tasks_lib.apply_vision(base)
+  clause = lambda s: next(c for c in s.tasks[6].success if c[0] == "rel")  # put_cheese_in_bowl
+  (_, obj, ref, lo0, hi0), (_, _, _, lo1, hi1) = clause(base), clause(vis)
+  assert (obj, ref) == ("cheese", "bowl")
+  rest = lambda s: s.top(ref) + s.body(obj).half_height  # resting height above the bowl's origin
+  dz = rest(vis) - rest(base)
+  assert dz > 0.004  # bowl x1.15 and cheese x1.1
+  np.testing.assert_allclose([lo1[2] - lo0[2], hi1[2] - hi0[2]], [dz, dz], atol=1e-7)
+  assert lo1[:2] == lo0[:2] and hi1[:2] == hi0[:2]
+  # Both bands hold their object's nominal resting height at the same place.
+  assert lo0[2] < rest(base) < hi0[2] and lo1[2] < rest(vis) < hi1[2]
+  assert (rest(vis) - lo1[2]) == pytest.approx(rest(base) - lo0[2])
+  # Clauses on unscaled bodies and joint clauses are untouched.
+  assert tasks_lib.apply_vision(tasks_lib.get_suite("goal")).tasks[0].success == base.tasks[0].success
+
+
 def test_layout_variant_mirrors_positions_only(goal):
   lay = suite_lib.Env("goal", "layout", render=False)
   q0, q1 = np.asarray(goal._init_qpos), np.asarray(lay._init_qpos)

@@ -521,8 +521,9 @@ def get_suite(name: str) -> Suite:
 
 
 def apply_vision(s: Suite) -> Suite:
-  """The `vision` variant: recolour / rescale the geoms listed in suite.vision (physics too)."""
-  s = copy.deepcopy(s)
+  """The `vision` variant: recolour / rescale the geoms listed in suite.vision (physics and
+  the success clauses' resting-height bands too)."""
+  base, s = s, copy.deepcopy(s)
   for b in s.bodies:
     for g in b.geoms:
       v = s.vision.get(g.name)
@@ -541,4 +542,21 @@ def apply_vision(s: Suite) -> Suite:
     for gname in list(t.rgba):
       if "rgba" in s.vision.get(gname, {}):
         t.rgba[gname] = s.vision[gname]["rgba"]
+    t.success = [_follow_sizes(c, base, s) for c in t.success]
   return s
+
+
+def _follow_sizes(clause, old: Suite, new: Suite):
+  """A 'rel' clause's height band moved by what the rescale did to the resting height.
+
+  An object resting on `ref` sits at top(ref) + half_height(obj) above ref's origin; a
+  band written for the base sizes would reject the enlarged object resting where it
+  physically must (the 15%-larger bowl lifts the cheese on it by 4.5 mm).
+  """
+  if clause[0] != "rel":
+    return clause
+  kind, obj, ref, lo, hi = clause
+  dz = (new.top(ref) - old.top(ref)) + (new.body(obj).half_height - old.body(obj).half_height)
+  if dz == 0.0:
+    return clause
+  return (kind, obj, ref, (lo[0], lo[1], lo[2] + dz), (hi[0], hi[1], hi[2] + dz))
