@@ -239,28 +239,30 @@ def random_params(abstract: Any, seed: int = 0, *, std: float = 0.02, out_shardi
   # its own folded key. A single jit that drew the whole 7B tree (stacked same-shape
   # groups sliced into ~300 outputs) sat in XLA's GPU compiler for over 2 minutes on an
   # H200; a handful of one-output programs compile in about a second each.
-  shard_leaves = (jax.tree_util.tree_leaves(out_shardings, is_leaf=lambda x: isinstance(x, jax.sharding.Sharding))
-                  if out_shardings is not None else [None] * len(flat))
-  if isinstance(out_shardings, jax.sharding.Sharding):
+  if out_shardings is None or isinstance(out_shardings, jax.sharding.Sharding):
     shard_leaves = [out_shardings] * len(flat)
+  else:
+    shard_leaves = jax.tree_util.tree_leaves(out_shardings, is_leaf=lambda x: isinstance(x, jax.sharding.Sharding))
   if len(shard_leaves) != len(flat):
     raise ValueError(f"random_params: out_shardings has {len(shard_leaves)} leaves, the param tree {len(flat)}")
   draws: Dict[Tuple[Any, ...], Any] = {}
 
-  def draw_fn(shape, dtype, sh, gain):
-    key_ = (shape, np.dtype(dtype).name, sh, gain)
+  def draw_fn(shape, dtype, sh, fill):
+    """fill: None draws N(0, std^2); a number gives a constant leaf."""
+    key_ = (shape, np.dtype(dtype).name, sh, fill)
     if key_ not in draws:
       kw = {} if sh is None else {"out_shardings": sh}
-      if len(shape) >= 2:
+      if fill is None:
         f = lambda k: std * jax.random.normal(k, shape, dtype)
       else:
-        f = lambda k: jax.numpy.full(shape, 1.0 if gain else 0.0, dtype)
+        f = lambda k: jax.numpy.full(shape, fill, dtype)
       draws[key_] = jax.jit(f, **kw)
     return draws[key_]
 
   # The rbg generator is one XLA op per draw: quick to compile on every backend.
   key = jax.random.key(seed, impl="rbg")
-  leaves = [draw_fn(tuple(x.shape), x.dtype, sh, len(x.shape) < 2 and is_gain(path))(jax.random.fold_in(key, i))
+  fill = lambda path, x: None if len(x.shape) >= 2 else (1.0 if is_gain(path) else 0.0)
+  leaves = [draw_fn(tuple(x.shape), x.dtype, sh, fill(path, x))(jax.random.fold_in(key, i))
             for i, ((path, x), sh) in enumerate(zip(flat, shard_leaves))]
   return jax.block_until_ready(jax.tree_util.tree_unflatten(treedef, leaves))
 

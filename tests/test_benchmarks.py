@@ -253,7 +253,7 @@ def _gpu_suite(part, tmp_path):
   (shim / "python3").chmod(0o755)
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"))
-  # Run from a copy-free cwd without .whl so nothing is pip-installed.
+  # cwd = tmp_path: there is no .whl/ there, so the script installs nothing.
   r = subprocess.run(["bash", os.path.join(root, "benchmarks", "gpu_suite.sh"), part], cwd=tmp_path, env=env,
                      capture_output=True, text=True, timeout=60)
   calls = log.read_text().splitlines() if log.exists() else []

@@ -552,6 +552,9 @@ def _follow_sizes(clause, old: Suite, new: Suite):
   An object resting on `ref` sits at top(ref) + half_height(obj) above ref's origin; a
   band written for the base sizes would reject the enlarged object resting where it
   physically must (the 15%-larger bowl lifts the cheese on it by 4.5 mm).
+  Assumes the clause is an on/in relation: a side-by-side one (plate_front: plate next
+  to the stove) would shift by -half_height(ref) instead, and no variant rescales the
+  bodies of such a clause.
   """
   if clause[0] != "rel":
     return clause
