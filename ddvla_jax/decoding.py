@@ -23,7 +23,9 @@ Decoding step k = 0..T-1 of `decode` (variant "design"):
   4. keep the top L - n_k positions by score (ties: lower position first),
      mask the rest; n_k = floor(U * gamma((k+1)/T)) with gamma =
      `masking.mask_ratio(schedule, .)` and U the number of initially masked
-     positions (L when decoding from scratch); n_{T-1} = 0;
+     positions (L when decoding from scratch); n_{T-1} = 0. The counts are
+     exact (`schedule_counts`, a trace-time table over U), not a float32
+     floor that can land one off;
   5. re-masking (`remask=True`, not on the last step): a position committed
      before step k (not a fixed `init_tokens` entry) whose current probability
      p_i(a_i) is below eta_k = eta_max * k / T becomes [MASK] again.
@@ -49,6 +51,7 @@ shared.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
@@ -57,14 +60,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ddvla_jax._config_io import check_keys
-from ddvla_jax.masking import SCHEDULES, _check_choice, mask_ratio
+from ddvla_jax.masking import SCHEDULES, _check_choice
 
 RANKINGS = ("max_confidence", "confidence_gap", "random")
 TEMPERATURES = ("linear", "fixed")
 VARIANTS = ("design", "maskgit")
-# Added to the schedule's ratio before the floor in n_k: float32 cos(pi/3)
-# rounds to 0.49999997, which would turn floor(56 * 0.5) = 28 into 27.
-_RATIO_SLACK = 1e-6
+# A cosine count U cos(pi/2 t) computed in float64 closer than this to an
+# integer (and not exactly one) cannot be floored with confidence.
+_COS_MARGIN = 1e-9
 
 Trace = Dict[str, jax.Array]
 
@@ -157,11 +160,52 @@ def _prepare_init_tokens(init_tokens, batch_size: int, length: int, num_classes:
   return jnp.asarray(init_tokens, jnp.int32)
 
 
-def _schedule_ratios(schedule: str, steps: int) -> np.ndarray:
-  """`[T]` float32 gamma((k+1)/T), evaluated at trace time (T is static)."""
-  with jax.ensure_compile_time_eval():
-    t = np.arange(1, steps + 1, dtype=np.float32) / np.float32(steps)
-    return np.asarray(mask_ratio(schedule, t), np.float32)
+def _count(schedule: str, u: int, j: int, steps: int) -> int:
+  """floor(u * gamma(j / steps)) exactly, for 1 <= j <= steps, 0 <= u."""
+  if schedule == "linear":        # gamma = 1 - t: integer arithmetic
+    return u * (steps - j) // steps
+  if schedule == "square":        # gamma = 1 - t^2
+    return u * (steps * steps - j * j) // (steps * steps)
+  if schedule == "sqrt":          # gamma = 1 - sqrt(t): u - ceil(u sqrt(j / T))
+    # ceil(u sqrt(j/T)) is the least m >= 0 with m^2 T >= u^2 j.
+    target = u * u * j
+    m = math.isqrt(target // steps)
+    while m * m * steps < target:
+      m += 1
+    return u - m
+  if schedule == "constant_one":
+    return u
+  # cosine. On [0, pi/2] cos is rational only at 0, pi/3 and pi/2 (Niven), so
+  # u cos(pi/2 j/T) is an integer only there; elsewhere it is irrational and
+  # float64 (error ~1e-16 u) floors it right unless it lies within
+  # _COS_MARGIN of an integer, which is refused rather than guessed.
+  if j == steps or u == 0:
+    return 0
+  if 3 * j == 2 * steps:          # cos(pi/3) = 1/2
+    return u // 2
+  x = u * math.cos(0.5 * math.pi * j / steps)
+  n = math.floor(x)
+  if min(x - n, n + 1 - x) < _COS_MARGIN:
+    raise ValueError(f"cosine schedule count for U={u}, T={steps}, step {j - 1} is within "
+                     f"{_COS_MARGIN} of an integer ({x!r}); float64 cannot floor it safely")
+  return n
+
+
+@functools.lru_cache(maxsize=64)
+def schedule_counts(schedule: str, steps: int, max_unknown: int) -> np.ndarray:
+  """`[T, max_unknown + 1]` int32 table: entry [k, U] = n_k, the positions left
+  masked after step k when U were masked at the start.
+
+  n_k = floor(U * gamma((k+1)/T)) computed exactly (integer arithmetic for
+  linear / square / sqrt, float64 with the exact rational cases for cosine),
+  and n_{T-1} = 0. Built once per (schedule, T, L) at trace time.
+  """
+  _check_choice("schedule", schedule, SCHEDULES)
+  table = np.zeros((steps, max_unknown + 1), np.int32)
+  for k in range(steps - 1):  # the last row stays 0: every position is filled
+    table[k] = [_count(schedule, u, k + 1, steps) for u in range(max_unknown + 1)]
+  table.setflags(write=False)
+  return table
 
 
 def _gumbel_argmax(rng: jax.Array, logp: jax.Array, tau: jax.Array) -> jax.Array:
@@ -234,9 +278,9 @@ def decode(logits_fn: Callable[[jax.Array], jax.Array], rng: jax.Array, *, batch
 
   T, B, L, K = config.steps, batch_size, length, num_classes
   mask_id = K
-  ratios = jnp.asarray(_schedule_ratios(config.schedule, T))
+  counts = jnp.asarray(schedule_counts(config.schedule, T, L))  # [T, L + 1]
   fixed = tokens0 != mask_id                                    # [B, L]
-  num_unknown = jnp.sum(~fixed, axis=-1).astype(jnp.float32)    # [B]
+  num_unknown = jnp.sum(~fixed, axis=-1).astype(jnp.int32)      # [B]
   maskgit = config.variant == "maskgit"
 
   def body(k, state):
@@ -272,8 +316,7 @@ def decode(logits_fn: Callable[[jax.Array], jax.Array], rng: jax.Array, *, batch
     score = jnp.where(masked, metric, jnp.inf)
 
     # Step 4: keep the top L - n_k (never fewer than the already committed).
-    n_masked = jnp.floor(num_unknown * (ratios[k] + _RATIO_SLACK))
-    n_masked = jnp.where(k == T - 1, 0.0, jnp.clip(n_masked, 0.0, num_unknown)).astype(jnp.int32)
+    n_masked = counts[k][num_unknown]                            # [B]; row T - 1 is all 0
     num_keep = jnp.maximum(L - n_masked, jnp.sum(~masked, axis=-1).astype(jnp.int32))
     new_tokens = jnp.where(_keep_top(score, num_keep), cand, mask_id)
 

@@ -384,3 +384,81 @@ def test_keep_top_ties_and_nan():
   score = jnp.asarray([[0.5, jnp.nan, 0.5, jnp.inf, 0.1]])
   np.testing.assert_array_equal(np.asarray(_keep_top(score, jnp.asarray([2]))), [[True, False, False, True, False]])
   np.testing.assert_array_equal(np.asarray(_keep_top(score, jnp.asarray([4]))), [[True, False, True, True, True]])
+
+
+# ----------------------------------------------------------------------------- exact schedule counts
+
+_PI = __import__("decimal").Decimal("3.14159265358979323846264338327950288419716939937510582097494459")
+
+
+def _dec_cos(x):
+  """cos(x) for a Decimal x in [0, pi/2] to ~50 digits (Taylor series; the exact reference)."""
+  import decimal
+  with decimal.localcontext() as ctx:
+    ctx.prec = 60
+    term, total, n = decimal.Decimal(1), decimal.Decimal(1), 0
+    while abs(term) > decimal.Decimal(10) ** -55:
+      n += 2
+      term = -term * x * x / ((n - 1) * n)
+      total += term
+    return total
+
+
+def _reference_counts(schedule, steps, max_u):
+  """[T, U+1] n_k = the largest n with n <= U gamma((k+1)/T), decided without floats."""
+  import decimal
+  from fractions import Fraction
+  out = np.zeros((steps, max_u + 1), np.int64)
+  for k in range(steps - 1):
+    j = k + 1
+    with decimal.localcontext() as ctx:
+      ctx.prec = 60
+      cos = _dec_cos(_PI / 2 * j / steps) if schedule == "cosine" else None
+    for u in range(max_u + 1):
+      if schedule == "linear":
+        n = math.floor(Fraction(u * (steps - j), steps))
+      elif schedule == "square":
+        n = math.floor(u * (1 - Fraction(j, steps) ** 2))
+      elif schedule == "sqrt":  # n <= u (1 - sqrt(j/T))  <=>  (u - n)^2 T >= u^2 j
+        ok = lambda n: 0 <= n <= u and (u - n) ** 2 * steps >= u * u * j  # noqa: E731
+        n = max(0, math.floor(u * (1 - math.sqrt(j / steps))) - 1)  # a guess; the predicate decides
+        while ok(n + 1):
+          n += 1
+        while n > 0 and not ok(n):
+          n -= 1
+      elif schedule == "constant_one":
+        n = u
+      else:
+        with decimal.localcontext() as ctx:
+          ctx.prec = 60
+          x = u * cos
+          # Exact integers (cos(pi/3) = 1/2) come out a hair off in any finite precision.
+          n = int((x + decimal.Decimal(10) ** -40).to_integral_value(decimal.ROUND_FLOOR))
+      out[k, u] = n
+  return out
+
+
+@pytest.mark.parametrize("schedule", ["cosine", "linear", "sqrt", "square", "constant_one"])
+def test_schedule_counts_are_exact_on_the_grid(schedule):
+  from ddvla_jax.decoding import schedule_counts
+  for steps in range(1, 33):  # U <= 300 covers every L <= 300 (the table depends on U only)
+    ref = _reference_counts(schedule, steps, 300)
+    np.testing.assert_array_equal(schedule_counts(schedule, steps, 300), ref,
+                                  err_msg=f"{schedule} T={steps}")
+  np.testing.assert_array_equal(schedule_counts(schedule, 13, 117), _reference_counts(schedule, 13, 117))
+
+
+def test_schedule_count_regression_and_decode_uses_it():
+  from ddvla_jax.decoding import schedule_counts
+  # L = 117, T = 13, k = 10: 117 cos(11 pi / 26) = 27.99993, so 27 stay masked; the float32 ratio
+  # plus the old 1e-6 slack floored to 28.
+  old = math.floor(117 * (float(np.cos(np.float32(0.5 * np.pi) * np.float32(11 / 13))) + 1e-6))
+  assert old == 28 and schedule_counts("cosine", 13, 117)[10, 117] == 27
+  assert schedule_counts("cosine", 12, 56)[7, 56] == 28  # cos(pi/3) = 1/2 exactly: 28, not 27
+  l, k = 117, 16
+  target = jax.random.randint(jax.random.key(9), (1, l), 0, k, jnp.int32)
+  base = 6.0 * jax.nn.one_hot(target, k) + jax.random.normal(jax.random.key(3), (1, l, k))
+  _, trace = _run(lambda tokens: base, config=DecodeConfig(steps=13, remask=False), b=1, l=l, k=k)
+  committed = np.asarray(trace["committed"]).sum(-1)[:, 0]
+  np.testing.assert_array_equal(committed, l - schedule_counts("cosine", 13, l)[:, l])
+  assert committed[10] == l - 27

@@ -60,18 +60,25 @@ def _rel(a, b):
 
 # ----------------------------------------------------------------------------- parity
 
-@pytest.mark.parity
-@pytest.mark.parametrize("tied,fused", [(False, False), (True, False), (False, True)])
-def test_logits_match_transformers(tied, fused):
+def _hf_llama(cfg, rope=None, **hf_kwargs):
+  """(torch, random transformers LlamaForCausalLM for `cfg`, its state dict, our params).
+
+  rope: HF rope dict ({'rope_type': ..., ...}) or None; given as transformers
+  5's `rope_parameters`, or 4's `rope_theta` + `rope_scaling`.
+  """
+  import inspect
   torch = pytest.importorskip("torch")
   transformers = pytest.importorskip("transformers")
-  cfg = CFG.replace(tie_embeddings=tied, fused_projections=fused)
+  if "rope_parameters" in inspect.signature(transformers.LlamaConfig.__init__).parameters:
+    hf_kwargs["rope_parameters"] = {"rope_type": "default", **(rope or {}), "rope_theta": cfg.rope_theta}
+  else:
+    hf_kwargs.update(rope_theta=cfg.rope_theta, rope_scaling=rope)
   hf_cfg = transformers.LlamaConfig(
       vocab_size=cfg.vocab_size, hidden_size=cfg.hidden_size,
       intermediate_size=cfg.intermediate_size, num_hidden_layers=cfg.num_layers,
       num_attention_heads=cfg.num_heads, num_key_value_heads=cfg.num_kv_heads,
-      rope_theta=cfg.rope_theta, rms_norm_eps=cfg.rms_norm_eps, tie_word_embeddings=tied,
-      attention_bias=False, mlp_bias=False)
+      rms_norm_eps=cfg.rms_norm_eps, tie_word_embeddings=cfg.tie_embeddings,
+      attention_bias=False, mlp_bias=False, **hf_kwargs)
   torch.manual_seed(0)
   model = transformers.LlamaForCausalLM(hf_cfg).eval().float()
   with torch.no_grad():  # non-trivial norm scales and larger weights than HF init
@@ -79,6 +86,14 @@ def test_logits_match_transformers(tied, fused):
       p.copy_(1.0 + 0.1 * torch.randn_like(p) if "norm" in name else 0.2 * torch.randn_like(p))
   sd = {k: v.detach().numpy() for k, v in model.state_dict().items()}
   params = common.assign(WL.param_template(cfg), WL.hf_to_params(sd, cfg))
+  return torch, model, sd, params
+
+
+@pytest.mark.parity
+@pytest.mark.parametrize("tied,fused", [(False, False), (True, False), (False, True)])
+def test_logits_match_transformers(tied, fused):
+  cfg = CFG.replace(tie_embeddings=tied, fused_projections=fused)
+  torch, model, sd, params = _hf_llama(cfg)
 
   b, s = 2, 11
   ids = np.random.default_rng(0).integers(0, cfg.vocab_size, (b, s))
@@ -99,6 +114,114 @@ def test_logits_match_transformers(tied, fused):
   back = WL.params_to_hf(params, cfg)
   for k, v in back.items():
     np.testing.assert_array_equal(v, sd[k], err_msg=k)
+
+
+# RoPE scalings whose llama3 band edges (original_max / high, original_max / low = 16, 64)
+# split CFG's 8 frequencies (head_dim 16, theta 500; wavelengths 6.3 .. 1435) into all
+# three bands: 2 kept, 1 blended, 5 divided by the factor.
+LLAMA3 = {"rope_type": "llama3", "factor": 8.0, "low_freq_factor": 1.0, "high_freq_factor": 4.0,
+          "original_max_position_embeddings": 64}
+LINEAR = {"rope_type": "linear", "factor": 4.0}
+
+
+@pytest.mark.parity
+@pytest.mark.parametrize("rope", [LINEAR, LLAMA3], ids=["linear", "llama3"])
+def test_rope_scaling_matches_transformers(rope):
+  cfg = CFG.replace(rope_scaling=rope)
+  torch, model, _, params = _hf_llama(cfg, rope, max_position_embeddings=1024)
+  b, s = 2, 11
+  ids = np.random.default_rng(8).integers(0, cfg.vocab_size, (b, s))
+  pos = np.arange(s)[None].repeat(b, 0) + np.array([[5], [300]])  # past original_max too
+  with torch.no_grad():
+    ref = model(torch.tensor(ids), position_ids=torch.tensor(pos)).logits.numpy()
+  kw = dict(positions=jnp.asarray(pos, jnp.int32), attn_mask=_causal(b, s))
+  _, logits, _ = _apply(cfg)({"params": params}, jnp.asarray(ids, jnp.int32), **kw)
+  assert _rel(logits, ref) <= 1e-5, _rel(logits, ref)
+  _, unscaled, _ = _apply(CFG)({"params": params}, jnp.asarray(ids, jnp.int32), **kw)
+  assert _rel(unscaled, ref) > 1e-2  # the scaling matters at these positions
+
+
+def test_llama3_inv_freq_bands():
+  base = L.rope_inv_freq(16, 500.0)
+  scaled = L.rope_inv_freq(16, 500.0, L.RopeScaling.from_hf(LLAMA3))
+  wavelen = 2 * np.pi / base
+  keep, scale = wavelen < 16, wavelen > 64
+  blend = ~keep & ~scale
+  assert keep.sum() == 2 and blend.sum() == 1 and scale.sum() == 5
+  np.testing.assert_array_equal(scaled[keep], base[keep])
+  np.testing.assert_allclose(scaled[scale], base[scale] / 8, rtol=1e-6)
+  # Blend weight (64 / wavelen - 1) / 3 between base / 8 and base.
+  w = (64 / wavelen[blend] - 1) / 3
+  np.testing.assert_allclose(scaled[blend], (1 - w) * base[blend] / 8 + w * base[blend], rtol=1e-6)
+  np.testing.assert_allclose(L.rope_inv_freq(16, 500.0, L.RopeScaling.from_hf(LINEAR)), base / 4,
+                             rtol=1e-7)
+
+
+def test_rope_scaling_config_roundtrip_and_errors():
+  cfg = CFG.replace(rope_scaling=LLAMA3)
+  assert cfg.rope_scaling == L.RopeScaling("llama3", 8.0, 1.0, 4.0, 64)
+  d = json.loads(json.dumps(cfg.to_dict()))
+  assert L.LlamaConfig.from_dict(d) == cfg and hash(cfg) != hash(CFG)
+  # Unset, the key is left out: configs saved before rope scaling existed still compare equal.
+  assert "rope_scaling" not in CFG.to_dict()
+  with pytest.raises(ValueError, match="rope_scaling type 'yarn' is not implemented"):
+    CFG.replace(rope_scaling={"rope_type": "yarn", "factor": 4.0})
+  with pytest.raises(ValueError, match=r"keys \['beta_fast'\] that are not implemented"):
+    CFG.replace(rope_scaling={**LLAMA3, "beta_fast": 32})
+  with pytest.raises(ValueError, match="factor must be a float > 0"):
+    L.RopeScaling("linear", 0.0)
+
+
+HF_BASE = {"model_type": "llama", "vocab_size": 97, "hidden_size": 64, "intermediate_size": 96,
+           "num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 2,
+           "rope_theta": 500.0, "rms_norm_eps": 1e-5, "hidden_act": "silu",
+           "tie_word_embeddings": False, "max_position_embeddings": 2048}
+
+
+@pytest.mark.parametrize("extra,match", [
+    ({"rope_scaling": {"rope_type": "yarn", "factor": 4.0}}, "rope_scaling type 'yarn' is not implemented"),
+    ({"rope_scaling": {"type": "dynamic", "factor": 2.0}}, "rope_scaling type 'dynamic'"),
+    ({"rope_parameters": {"rope_type": "longrope", "rope_theta": 500.0}}, "'longrope'"),
+    ({"attention_bias": True}, "attention_bias=True"),
+    ({"mlp_bias": True}, "mlp_bias=True"),
+    ({"hidden_act": "gelu"}, "hidden_act 'gelu'"),
+    ({"partial_rotary_factor": 0.5}, "partial_rotary_factor=0.5"),
+    ({"model_type": "mistral", "sliding_window": 4096}, "model_type 'mistral' is not 'llama'"),
+])
+def test_config_from_hf_refuses_unimplemented_features(extra, match):
+  with pytest.raises(common.WeightImportError, match=match) as e:
+    WL.config_from_hf({**HF_BASE, **extra})
+  assert "\n" not in str(e.value)
+
+
+def test_config_from_hf_reads_both_rope_generations():
+  assert WL.config_from_hf(HF_BASE) == CFG
+  v4 = WL.config_from_hf({**HF_BASE, "rope_scaling": LLAMA3})
+  v5 = WL.config_from_hf({**{k: v for k, v in HF_BASE.items() if k != "rope_theta"},
+                          "rope_parameters": {**LLAMA3, "rope_theta": 500.0}})
+  assert v4 == v5 == CFG.replace(rope_scaling=LLAMA3)
+  legacy = WL.config_from_hf({**HF_BASE, "rope_scaling": {"type": "linear", "factor": 2.0}})
+  assert legacy.rope_scaling == L.RopeScaling("linear", 2.0)
+  assert WL.config_from_hf({**HF_BASE, "rope_scaling": None}).rope_scaling is None
+
+
+def test_load_hf_llama_checks_the_config_json_beside_the_weights(tmp_path):
+  common.save_safetensors(WL.params_to_hf(_init(CFG), CFG), str(tmp_path / "model.safetensors"))
+  write = lambda d: (tmp_path / "config.json").write_text(json.dumps(d))  # noqa: E731
+  write(HF_BASE)
+  WL.load_hf_llama(str(tmp_path), CFG)  # agrees: loads
+  assert WL.hf_llama_config(str(tmp_path / "model.safetensors")) == CFG
+  write({**HF_BASE, "rope_scaling": LLAMA3})  # tensors alone would load and give wrong logits
+  with pytest.raises(common.WeightImportError, match="rope scaling .*llama3.* vs rope_scaling=None"):
+    WL.load_hf_llama(str(tmp_path), CFG)
+  WL.load_hf_llama(str(tmp_path), CFG.replace(rope_scaling=LLAMA3))
+  write({**HF_BASE, "rope_scaling": {"rope_type": "yarn", "factor": 4.0}})
+  with pytest.raises(common.WeightImportError, match="unsupported Llama config: rope_scaling type 'yarn'"):
+    WL.load_hf_llama(str(tmp_path), CFG)
+  write({**HF_BASE, "hidden_size": 128, "rms_norm_eps": 1e-6})
+  with pytest.raises(common.WeightImportError,
+                     match=r"hidden_size=128 vs hidden_size=64; rms_norm_eps=1e-06 vs rms_norm_eps=1e-05"):
+    WL.load_hf_llama(str(tmp_path), CFG)
 
 
 # ----------------------------------------------------------------------------- cache

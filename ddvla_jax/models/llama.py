@@ -2,7 +2,8 @@
 
 The model is a decoder-only Llama-2 (RMSNorm, rotary embeddings with the HF
 `rotate_half` convention, grouped-query attention, SwiGLU MLP, optionally tied
-embeddings). Unlike a plain LM it takes the attention mask from the caller
+embeddings). Llama-3-style rotary scaling (`rope_scaling`, types "linear" and
+"llama3", HF semantics) rescales the rotary frequencies; see `RopeScaling`. Unlike a plain LM it takes the attention mask from the caller
 (`ddvla_jax.masking.attention_mask` builds it), because the discrete diffusion
 policy needs a prefix-causal / action-bidirectional pattern (DESIGN
 "Sequence").
@@ -80,6 +81,74 @@ def _dtype_name(dtype) -> str:
   return jnp.dtype(dtype).name
 
 
+ROPE_SCALING_TYPES = ("linear", "llama3")
+
+
+@dataclasses.dataclass(frozen=True)
+class RopeScaling:
+  """Rotary frequency scaling, as HF's `rope_scaling` / `rope_parameters` dicts.
+
+  linear: every inverse frequency is divided by `factor` (position
+    interpolation).
+  llama3: frequencies whose wavelength exceeds original_max_position /
+    low_freq_factor are divided by `factor`, those shorter than
+    original_max_position / high_freq_factor are kept, and the band between
+    is blended linearly in original_max_position / wavelength (Llama 3.1).
+  """
+  rope_type: str
+  factor: float
+  low_freq_factor: float = 1.0
+  high_freq_factor: float = 4.0
+  original_max_position: int = 8192
+
+  def __post_init__(self):
+    if self.rope_type not in ROPE_SCALING_TYPES:
+      raise ValueError(f"rope_scaling type {self.rope_type!r} is not implemented; supported: "
+                       f"{ROPE_SCALING_TYPES}")
+    if isinstance(self.factor, bool) or not isinstance(self.factor, (int, float)) or not self.factor > 0:
+      raise ValueError(f"rope_scaling factor must be a float > 0; got {self.factor!r}")
+    if self.rope_type == "llama3":
+      if not 0 < self.low_freq_factor < self.high_freq_factor:
+        raise ValueError("llama3 rope_scaling needs 0 < low_freq_factor < high_freq_factor; got "
+                         f"{self.low_freq_factor}, {self.high_freq_factor}")
+      if isinstance(self.original_max_position, bool) or not isinstance(
+          self.original_max_position, (int, np.integer)) or self.original_max_position < 1:
+        raise ValueError("llama3 rope_scaling original_max_position must be a positive int; got "
+                         f"{self.original_max_position!r}")
+
+  @classmethod
+  def from_hf(cls, d: dict) -> "RopeScaling":
+    """HF dict (`rope_type` or legacy `type`, `factor`, ...) -> RopeScaling; unknown keys refused."""
+    d = dict(d)
+    kind = d.pop("rope_type", None) or d.pop("type", None)
+    d.pop("type", None)
+    d.pop("rope_theta", None)  # transformers 5 keeps theta inside rope_parameters; read separately
+    known = {"factor": "factor", "low_freq_factor": "low_freq_factor",
+             "high_freq_factor": "high_freq_factor",
+             "original_max_position_embeddings": "original_max_position",
+             "original_max_position": "original_max_position"}
+    unknown = sorted(set(d) - set(known))
+    if unknown:
+      raise ValueError(f"rope_scaling {kind!r} has keys {unknown} that are not implemented")
+    if "factor" not in d:
+      raise ValueError(f"rope_scaling {kind!r} lacks 'factor'")
+    return cls(rope_type=kind, **{known[k]: v for k, v in d.items()})
+
+  def scale_inv_freq(self, inv_freq: np.ndarray) -> np.ndarray:
+    """inv_freq: [Dh/2] -> scaled [Dh/2] (same dtype)."""
+    if self.rope_type == "linear":
+      return (inv_freq / self.factor).astype(inv_freq.dtype)
+    wavelen = 2 * np.pi / inv_freq
+    low_wavelen = self.original_max_position / self.low_freq_factor    # longer: fully scaled
+    high_wavelen = self.original_max_position / self.high_freq_factor  # shorter: untouched
+    smooth = ((self.original_max_position / wavelen - self.low_freq_factor) /
+              (self.high_freq_factor - self.low_freq_factor))
+    blended = (1 - smooth) * inv_freq / self.factor + smooth * inv_freq
+    out = np.where(wavelen > low_wavelen, inv_freq / self.factor,
+                   np.where(wavelen < high_wavelen, inv_freq, blended))
+    return out.astype(inv_freq.dtype)
+
+
 @dataclasses.dataclass(frozen=True)
 class LlamaConfig:
   """Shape and numerics of a Llama backbone (hashable, JSON-able via to_dict)."""
@@ -92,6 +161,7 @@ class LlamaConfig:
   head_dim: Optional[int] = None  # None -> hidden_size // num_heads
   rope_theta: float = 10000.0
   rms_norm_eps: float = 1e-5
+  rope_scaling: Optional[RopeScaling] = None  # also accepts the HF dict form
   tie_embeddings: bool = False
   param_dtype: Any = jnp.float32
   dtype: Any = jnp.float32  # compute dtype
@@ -111,6 +181,11 @@ class LlamaConfig:
         raise ValueError(f"hidden_size={self.hidden_size} is not divisible by num_heads="
                          f"{self.num_heads}; pass head_dim explicitly")
       object.__setattr__(self, "head_dim", self.hidden_size // self.num_heads)
+    if isinstance(self.rope_scaling, dict):
+      object.__setattr__(self, "rope_scaling", RopeScaling.from_hf(self.rope_scaling))
+    elif self.rope_scaling is not None and not isinstance(self.rope_scaling, RopeScaling):
+      raise ValueError(f"LlamaConfig.rope_scaling must be None, a RopeScaling or its dict; got "
+                       f"{self.rope_scaling!r}")
     if self.num_heads % self.num_kv_heads:
       raise ValueError(f"num_heads={self.num_heads} must be a multiple of num_kv_heads="
                        f"{self.num_kv_heads}")
@@ -132,11 +207,18 @@ class LlamaConfig:
     d = dataclasses.asdict(self)
     d["param_dtype"] = _dtype_name(self.param_dtype)
     d["dtype"] = _dtype_name(self.dtype)
+    # Omitted when unset, so configs saved before rope scaling existed still
+    # compare equal on resume (checkpoints.check_compatible).
+    if self.rope_scaling is None:
+      del d["rope_scaling"]
     return d
 
   @classmethod
   def from_dict(cls, d: dict) -> "LlamaConfig":
     check_keys(cls, d)
+    d = dict(d)
+    if isinstance(d.get("rope_scaling"), dict):
+      d["rope_scaling"] = RopeScaling(**d["rope_scaling"])
     return cls(**d)
 
   @classmethod
@@ -195,13 +277,26 @@ class RMSNorm(nn.Module):
     return xf.astype(c.dtype) * scale.astype(c.dtype)
 
 
-def apply_rope(x: Array, positions: Array, theta: float) -> Array:
+def rope_inv_freq(head_dim: int, theta: float, scaling: Optional[RopeScaling] = None) -> np.ndarray:
+  """[Dh/2] float32 inverse rotary frequencies theta^(-2i/Dh), optionally scaled.
+
+  A numpy constant built at trace time (all inputs are static config), in
+  float32 as HF builds its `inv_freq` buffer.
+  """
+  inv_freq = (1.0 / (np.float32(theta) ** (np.arange(0, head_dim, 2, dtype=np.float32) /
+                                           np.float32(head_dim)))).astype(np.float32)
+  return inv_freq if scaling is None else scaling.scale_inv_freq(inv_freq)
+
+
+def apply_rope(x: Array, positions: Array, theta: float,
+               scaling: Optional[RopeScaling] = None) -> Array:
   """Rotary embedding, HF `rotate_half` convention, computed in float32.
 
-  x: [B, S, N, Dh]; positions: [B, S] int. Returns x's dtype.
+  x: [B, S, N, Dh]; positions: [B, S] int; scaling: optional frequency
+  scaling (`RopeScaling`). Returns x's dtype.
   """
   dh = x.shape[-1]
-  inv_freq = 1.0 / (theta ** (jnp.arange(0, dh, 2, dtype=jnp.float32) / dh))  # [Dh/2]
+  inv_freq = jnp.asarray(rope_inv_freq(dh, theta, scaling))  # [Dh/2]
   angles = positions.astype(jnp.float32)[..., None] * inv_freq  # [B, S, Dh/2]
   cos = jnp.cos(angles)[:, :, None, :]
   sin = jnp.sin(angles)[:, :, None, :]
@@ -278,10 +373,10 @@ class Attention(nn.Module):
       v = jnp.einsum("bsd,dhk->bshk", x, wv.astype(c.dtype))
     wo = _param(self, "o_proj", (h, dh, d), ("heads", "head_dim", "embed"), _kernel_init,
                 c.param_dtype)
-    q = apply_rope(q, positions, c.rope_theta)
+    q = apply_rope(q, positions, c.rope_theta, c.rope_scaling)
     # k/v in the cache layout [B, KV, S, Dh]: the attention dots then have their
     # batch dims (B, KV) major-most, so the cache is never transposed per pass.
-    k = apply_rope(k, positions, c.rope_theta).transpose(0, 2, 1, 3)
+    k = apply_rope(k, positions, c.rope_theta, c.rope_scaling).transpose(0, 2, 1, 3)
     v = v.transpose(0, 2, 1, 3)
     new_cache = None
     if cache is None:

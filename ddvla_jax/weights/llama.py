@@ -23,18 +23,144 @@ that our model uses, so no head permutation is needed. Legacy
 per-layer params are stacked under `layers/` (see `stack_layer_params`); with
 `config.fused_projections` q/k/v and gate/up are fused (see
 `fuse_projection_params`). `params_to_hf` accepts every layout.
+
+config.json. `config_from_hf` reads an HF Llama config (transformers 4.x
+`rope_theta` + `rope_scaling`, or 5.x `rope_parameters`) into a `LlamaConfig`
+and refuses, in one line naming them, the features this model does not
+implement (other rope types, attention/MLP biases, non-SiLU activations,
+partial rotary, sliding windows, non-Llama model types): tensors alone would
+load and give wrong logits. `load_hf_llama` checks the config.json beside the
+weights against the config it is given (`check_hf_config`).
 """
 from __future__ import annotations
 
-from typing import Dict, Mapping, Optional
+import json
+import os
+from typing import Any, Dict, Mapping, Optional
 
 import numpy as np
 
-from ddvla_jax.models.llama import (LlamaConfig, fuse_projection_params, stack_layer_params,
+from ddvla_jax.models.llama import (ROPE_SCALING_TYPES, LlamaConfig, RopeScaling,
+                                    fuse_projection_params, stack_layer_params,
                                     unfuse_projection_params, unstack_layer_params)
 from ddvla_jax.weights import common
 
 _IGNORED_SUFFIXES = ("rotary_emb.inv_freq",)
+
+# HF key -> LlamaConfig field, with transformers' LlamaConfig defaults (used
+# when a key is absent from a full config.json).
+_HF_FIELDS = {
+    "vocab_size": ("vocab_size", 32000), "hidden_size": ("hidden_size", 4096),
+    "intermediate_size": ("intermediate_size", 11008),
+    "num_hidden_layers": ("num_layers", 32), "num_attention_heads": ("num_heads", 32),
+    "num_key_value_heads": ("num_kv_heads", None), "head_dim": ("head_dim", None),
+    "rms_norm_eps": ("rms_norm_eps", 1e-6), "tie_word_embeddings": ("tie_embeddings", False),
+}
+
+
+def _hf_rope(hf: Mapping[str, Any]):
+  """(rope_theta or None, RopeScaling or None, refusal or None) from either config generation."""
+  params = hf.get("rope_parameters") or {}
+  if isinstance(params, Mapping) and params and not ("rope_type" in params or "type" in params
+                                                      or "rope_theta" in params):
+    return None, None, "per-layer rope_parameters are not implemented"
+  theta = params.get("rope_theta", hf.get("rope_theta"))
+  scaling = hf.get("rope_scaling") or {k: v for k, v in params.items() if k != "rope_theta"}
+  kind = (scaling or {}).get("rope_type") or (scaling or {}).get("type")
+  if not scaling or kind in (None, "default"):
+    return theta, None, None
+  if kind not in ROPE_SCALING_TYPES:
+    return theta, None, (f"rope_scaling type {kind!r} is not implemented (supported: "
+                         f"{', '.join(ROPE_SCALING_TYPES)})")
+  try:
+    return theta, RopeScaling.from_hf(scaling), None
+  except ValueError as e:
+    return theta, None, str(e)
+
+
+def unsupported_hf_features(hf: Mapping[str, Any]) -> list:
+  """The features an HF config asks for that `Llama` does not implement (empty: none)."""
+  problems = []
+  model_type = hf.get("model_type", "llama")
+  if model_type != "llama":
+    problems.append(f"model_type {model_type!r} is not 'llama'")
+  act = hf.get("hidden_act", "silu")
+  if act not in ("silu", "swish"):
+    problems.append(f"hidden_act {act!r} is not implemented (only silu)")
+  for key in ("attention_bias", "mlp_bias"):
+    if hf.get(key):
+      problems.append(f"{key}=True is not implemented")
+  if hf.get("partial_rotary_factor", 1.0) != 1.0:
+    problems.append(f"partial_rotary_factor={hf['partial_rotary_factor']} is not implemented")
+  if hf.get("sliding_window") is not None:
+    problems.append(f"sliding_window={hf['sliding_window']} is not implemented")
+  problem = _hf_rope(hf)[2]
+  if problem:
+    problems.append(problem)
+  return problems
+
+
+def config_from_hf(hf: Mapping[str, Any], **overrides) -> LlamaConfig:
+  """HF Llama config.json dict -> `LlamaConfig` (overrides: e.g. dtype, scan_layers).
+
+  Raises `WeightImportError` (one line) naming every feature we do not implement.
+  """
+  problems = unsupported_hf_features(hf)
+  if problems:
+    raise common.WeightImportError("unsupported Llama config: " + "; ".join(problems))
+  kw = {field: hf.get(key, default) for key, (field, default) in _HF_FIELDS.items()}
+  if kw["num_kv_heads"] is None:
+    kw["num_kv_heads"] = kw["num_heads"]
+  theta, scaling, _ = _hf_rope(hf)
+  kw.update(rope_theta=10000.0 if theta is None else float(theta), rope_scaling=scaling)
+  kw.update(overrides)
+  return LlamaConfig(**kw)
+
+
+def check_hf_config(hf: Mapping[str, Any], config: LlamaConfig, what: str = "config.json") -> None:
+  """Refuse unsupported features, then any disagreement between `hf` and `config`.
+
+  Only keys present in `hf` are compared (OpenVLA's `text_config` is partial).
+  Raises one `WeightImportError` (one line) naming the fields.
+  """
+  problems = unsupported_hf_features(hf)
+  if problems:
+    raise common.WeightImportError(f"{what}: unsupported Llama config: " + "; ".join(problems))
+  diffs = []
+  for key, (field, _) in _HF_FIELDS.items():
+    if hf.get(key) is not None and hf[key] != getattr(config, field):
+      diffs.append(f"{key}={hf[key]!r} vs {field}={getattr(config, field)!r}")
+  theta, scaling, _ = _hf_rope(hf)
+  if theta is not None and float(theta) != config.rope_theta:
+    diffs.append(f"rope_theta={theta!r} vs rope_theta={config.rope_theta!r}")
+  if ("rope_scaling" in hf or "rope_parameters" in hf) and scaling != config.rope_scaling:
+    diffs.append(f"rope scaling {scaling} vs rope_scaling={config.rope_scaling}")
+  if diffs:
+    raise common.WeightImportError(f"{what} disagrees with the LlamaConfig: " + "; ".join(diffs))
+
+
+def _find_config_json(path: str, prefix: str) -> Optional[Dict[str, Any]]:
+  """The Llama section of the config.json beside `path` (file or dir), or None."""
+  directory = path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
+  try:
+    with open(os.path.join(directory, "config.json")) as f:
+      hf = json.load(f)
+  except FileNotFoundError:
+    return None
+  if "num_hidden_layers" in hf:        # a bare LM config: must describe a Llama
+    return hf
+  text = hf.get("text_config")         # a VLA's config: its LM part, when it says Llama
+  if prefix and isinstance(text, Mapping) and text.get("model_type", "llama") == "llama":
+    return dict(text)
+  return None
+
+
+def hf_llama_config(path: str, **overrides) -> LlamaConfig:
+  """`LlamaConfig` from the config.json beside an HF Llama checkpoint (file or dir)."""
+  hf = _find_config_json(path, prefix="")
+  if hf is None:
+    raise FileNotFoundError(f"hf_llama_config: no Llama config.json beside {path!r}")
+  return config_from_hf(hf, **overrides)
 
 
 def hf_shapes(config: LlamaConfig, prefix: str = "") -> Dict[str, tuple]:
@@ -143,9 +269,14 @@ def load_hf_llama(path: str, config: LlamaConfig, prefix: str = "",
                   template: Optional[Mapping] = None) -> dict:
   """Read HF Llama safetensors (file or sharded dir) -> our params (numpy, param dtype).
 
+  A config.json beside the weights is checked against `config` first
+  (`check_hf_config`): unsupported features and disagreeing shapes are refused.
   template: the param tree to match (default: `param_template(config)`);
   shapes and dtypes are checked and cast against it.
   """
+  hf = _find_config_json(path, prefix)
+  if hf is not None:
+    check_hf_config(hf, config, what=f"config.json beside {path}")
   sd = common.load_safetensors(path, prefix=prefix or None)
   params = hf_to_params(sd, config, prefix=prefix)
   if template is None:
