@@ -1,0 +1,1 @@
+"""Policy serving over the openpi websocket protocol (`python -m ddvla_jax.serve`; docs/serving.md)."""
