@@ -131,7 +131,10 @@ def test_rope_scaling_matches_transformers(rope):
   torch, model, _, params = _hf_llama(cfg, rope, max_position_embeddings=1024)
   b, s = 2, 11
   ids = np.random.default_rng(8).integers(0, cfg.vocab_size, (b, s))
-  pos = np.arange(s)[None].repeat(b, 0) + np.array([[5], [300]])  # past original_max too
+  # Up to position 70, past original_max = 64. Not much further: a float32 angle near
+  # position p carries ~p * 6e-8 rad of rounding, and a 1-ulp difference between torch's
+  # and numpy's float32 pow in inv_freq grows with p too (at p ~ 300 both reach ~1e-5).
+  pos = np.arange(s)[None].repeat(b, 0) + np.array([[5], [60]])
   with torch.no_grad():
     ref = model(torch.tensor(ids), position_ids=torch.tensor(pos)).logits.numpy()
   kw = dict(positions=jnp.asarray(pos, jnp.int32), attn_mask=_causal(b, s))
