@@ -302,9 +302,13 @@ def test_mismatched_tensors_are_listed_in_one_error(tmp_path):
   assert "blk.0.ffn_gate.weight [96, 64]" in msg
   assert "blk.0.attn_q.bias [64]" in msg
   assert "blk.1.ffn_up.weight [64, 64] vs [96, 64]" in msg
-  # A given config that disagrees with the file is caught by the same check.
-  with pytest.raises(common.WeightImportError, match="mis-shaped"):
-    G.load_gguf_llama(str(tmp_path / "bad.gguf"), config=cfg.replace(intermediate_size=64))
+  # A given config is checked against the file's metadata first, shapes and numerics alike.
+  good = tmp_path / "good.gguf"
+  write_gguf(good, cfg, _hf_state(cfg))
+  with pytest.raises(common.WeightImportError,
+                     match=r"intermediate_size=96 vs 64; rope_theta=500.0 vs 10000.0$"):
+    G.load_gguf_llama(str(good), config=cfg.replace(intermediate_size=64, rope_theta=10000.0))
+  G.load_gguf_llama(str(good), config=cfg.replace(scan_layers=True, dtype="bfloat16"))  # layout: free
 
 
 @pytest.mark.parametrize("meta,extra,match", [
@@ -362,7 +366,7 @@ def test_load_vla_from_gguf_replaces_only_the_llm(tmp_path):
     if not k.startswith("llm/"):
       np.testing.assert_array_equal(flat[k], flat0[k], err_msg=k)
   assert "action_embed" in report.kept and "llm/norm/scale" in report.from_checkpoint
-  with pytest.raises(common.WeightImportError, match="hidden_size=64 vs 128"):
+  with pytest.raises(common.WeightImportError, match="differs from the LlamaConfig.*hidden_size=64 vs 128"):
     G.load_vla_from_gguf(str(path), vcfg.replace(llm=cfg.replace(hidden_size=128)), init)
 
 

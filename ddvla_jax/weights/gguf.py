@@ -261,21 +261,34 @@ def gguf_to_hf_state(ckpt: GGUFCheckpoint, config: LlamaConfig) -> Dict[str, np.
   return sd
 
 
+# LlamaConfig fields that only choose numerics or a param layout: a file fits any value.
+_LAYOUT_FIELDS = ("param_dtype", "dtype", "remat", "remat_policy", "scan_layers", "fused_projections")
+
+
+def check_config(file_config: LlamaConfig, config: LlamaConfig, path: str) -> None:
+  """Raise `WeightImportError` (one line) naming the fields where `config` differs from the file's
+  (shapes, rope, eps, tying); numerics and layout fields are free."""
+  diff = [f"{f.name}={getattr(file_config, f.name)!r} vs {getattr(config, f.name)!r}"
+          for f in dataclasses.fields(config) if f.name not in _LAYOUT_FIELDS
+          and getattr(file_config, f.name) != getattr(config, f.name)]
+  if diff:
+    raise common.WeightImportError(f"{path}: the GGUF model differs from the LlamaConfig (file vs "
+                                   "given): " + "; ".join(diff))
+
+
 def load_gguf_llama(path: str, config: Optional[LlamaConfig] = None,
                     template: Optional[Mapping] = None, **overrides) -> Tuple[dict, LlamaConfig]:
   """GGUF file -> (our Llama params (numpy, param dtype), LlamaConfig).
 
   config: default `config_from_gguf` (with `overrides`, e.g. scan_layers=True);
-    a given config must match the file's tensors.
+    a given config must equal the file's up to numerics and layout (`check_config`).
   template: the param tree to match (default `weights.llama.param_template(config)`).
   """
   ckpt = read_gguf(path)
   if config is None:
     config = config_from_gguf(ckpt, **overrides)
   else:
-    problems = unsupported_gguf_features(ckpt)
-    if problems:
-      raise common.WeightImportError(f"{path}: unsupported GGUF model: " + "; ".join(problems))
+    check_config(config_from_gguf(ckpt), config, path)
   params = llama_w.hf_to_params(gguf_to_hf_state(ckpt, config), config)
   if template is None:
     template = llama_w.param_template(config)
@@ -405,15 +418,8 @@ def load_vla_from_gguf(path: str, vla_config, init: Mapping) -> Tuple[dict, GGUF
   (dtype, remat, scan/fused layouts); raises `WeightImportError` otherwise.
   """
   ckpt = read_gguf(path)
-  file_cfg = config_from_gguf(ckpt)
   llm = vla_config.llm
-  layout = ("param_dtype", "dtype", "remat", "remat_policy", "scan_layers", "fused_projections")
-  want = file_cfg.replace(**{k: getattr(llm, k) for k in layout})
-  if want != llm:
-    diff = [f"{f.name}={getattr(file_cfg, f.name)!r} vs {getattr(llm, f.name)!r}"
-            for f in dataclasses.fields(llm) if f.name not in layout
-            and getattr(file_cfg, f.name) != getattr(llm, f.name)]
-    raise common.WeightImportError(f"{path}: the GGUF model differs from VLAConfig.llm: " + "; ".join(diff))
+  check_config(config_from_gguf(ckpt), llm, path)
   llm_params = llama_w.hf_to_params(gguf_to_hf_state(ckpt, llm), llm)
   given = common.flatten(init)
   flat = {k: np.asarray(v) for k, v in given.items() if not k.startswith("llm/")}
