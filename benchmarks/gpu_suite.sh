@@ -39,8 +39,8 @@ case "$PART" in
     step 80 render_micro python3 benchmarks/env_throughput.py --mode render --batch 512 4096 \
       --variants unrolled major --out "$OUT/render.json" ;;
   train_eval)
-    OUT="$OUT" SUITE=${SUITE:-spatial} STEPS=${STEPS:-2000} EPISODES=${EPISODES:-20} \
-      TRAIN_ARGS="--config.train.save_every=500 ${TRAIN_ARGS:-}" \
+    OUT="$OUT" SUITE=${SUITE:-spatial} STEPS=${STEPS:-2000} EPISODES=${EPISODES:-50} \
+      TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 ${TRAIN_ARGS:-}" \
       step 570 mjx_train_eval bash benchmarks/mjx_train_eval.sh
     tail -5 "$OUT/mjx_train_eval.log" ;;
   latency|decode|policy)

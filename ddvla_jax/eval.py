@@ -132,7 +132,9 @@ def evaluate_suite(policy, suite: str, *, variant: Optional[str] = None, task_id
     sel = tids == t
     k = int(success[sel].sum())
     tasks.append({"task_id": t, "name": env.task_names[t], "instruction": instructions[int(np.argmax(sel))],
-                  "episodes": int(sel.sum()), "successes": k, "success_rate": k / max(int(sel.sum()), 1)})
+                  "episodes": int(sel.sum()), "successes": k, "success_rate": k / max(int(sel.sum()), 1),
+                  # per init state (ids 0..n-1), to check that success does not hinge on the index
+                  "success_by_init": success[sel].astype(int).tolist()})
   dec = dict(policy.decode_config.to_dict(), decoder=policy.decoder, attention=policy.attention)
   result = {"suite": suite, "variant": variant, "tasks": tasks, "success_rate": float(success.mean()),
             "episodes": int(len(success)), "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))},

@@ -370,6 +370,12 @@ def format_prompt(instruction: str, template: str = OPENVLA_PROMPT, lowercase: b
 _warned_truncation = False
 
 
+def longest_prompt(tokenizer: TextTokenizer, instructions: Sequence[str], template: str = OPENVLA_PROMPT,
+                   lowercase: bool = True) -> int:
+  """Ids in the longest formatted prompt of `instructions` (no BOS)."""
+  return max((len(tokenizer.encode(format_prompt(i, template, lowercase))) for i in instructions), default=0)
+
+
 def encode_prompts(tokenizer: TextTokenizer, instructions: Sequence[str], max_len: int,
                    template: str = OPENVLA_PROMPT, lowercase: bool = True,
                    on_overflow: str = "warn") -> Tuple[np.ndarray, np.ndarray]:

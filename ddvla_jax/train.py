@@ -53,10 +53,14 @@ def _demo_seed(cfg) -> int:
   return seed
 
 
+def _mjx_dataset_name(cfg) -> str:
+  return "ddvla_mjx_" + cfg.data.suite.replace(",", "_")
+
+
 def _mjx_demo_dir(cfg, demo_seed: int) -> str:
   root = cfg.data.cache_dir or os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")),
                                             "ddvla_jax", "mjx_demos")
-  return os.path.join(root, f"{cfg.data.suite}_ep{cfg.data.episodes_per_task}_px{cfg.data.render_size}"
+  return os.path.join(root, f"{cfg.data.suite.replace(',', '_')}_ep{cfg.data.episodes_per_task}_px{cfg.data.render_size}"
                             f"_s{demo_seed}")
 
 
@@ -76,6 +80,10 @@ def resolve_data(cfg):
   if cfg.data.source != "mjx":
     raise TrainingError(f"data.source={cfg.data.source!r} is not one of ('mjx', 'rlds')")
   from ddvla_jax.envs import generate  # the env package is only needed for MJX data
+  try:
+    generate.suite_names(cfg.data.suite)
+  except ValueError as e:
+    raise TrainingError(f"data.suite={cfg.data.suite!r}: {e}") from e
   demo_seed = _demo_seed(cfg)
   gen = lambda: generate.generate_episodes(cfg.data.suite, cfg.data.episodes_per_task, demo_seed,
                                            cfg.data.render_size, progress=jax.process_index() == 0)
@@ -86,14 +94,14 @@ def resolve_data(cfg):
   if jax.process_index() == 0 and not os.path.exists(done):
     from ddvla_jax.data import rlds
     logging.info("generating MJX demos for suite %r into %s (once; cached)", cfg.data.suite, out)
-    rlds.write_episodes(out, gen(), name=f"ddvla_mjx_{cfg.data.suite}", image_size=cfg.data.render_size,
+    rlds.write_episodes(out, gen(), name=_mjx_dataset_name(cfg), image_size=cfg.data.render_size,
                         overwrite=True)
     with open(done, "w") as f:
       f.write("ok\n")
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils
     multihost_utils.sync_global_devices("mjx_demos")
-  return os.path.join(out, f"ddvla_mjx_{cfg.data.suite}", "1.0.0")
+  return os.path.join(out, _mjx_dataset_name(cfg), "1.0.0")
 
 
 def _build_text_tokenizer(cfg, workdir: str, instructions):
@@ -107,7 +115,25 @@ def _build_text_tokenizer(cfg, workdir: str, instructions):
   return text.HFTextTokenizer.from_directory(cfg.model.text_tokenizer)
 
 
-def build_model_config(cfg, text_tokenizer) -> vla_lib.VLAConfig:
+PROMPT_HEADROOM = 8  # ids beyond the longest training prompt (paraphrases at eval), rounded up to a multiple of 8
+
+
+def prompt_length(cfg, text_tokenizer, instructions) -> int:
+  """`model.max_prompt_len`, or (0, the default) the longest templated training
+  instruction plus headroom, so no training prompt is ever cut."""
+  fixed = int(cfg.model.get("max_prompt_len", 0) or 0)
+  longest = text.longest_prompt(text_tokenizer, instructions, cfg.model.prompt_template)
+  if fixed:
+    if fixed < longest:
+      raise TrainingError(f"model.max_prompt_len={fixed} would cut the longest training prompt "
+                          f"({longest} tokens); raise it or leave it 0 to derive it from the data")
+    return fixed
+  return int(math.ceil((longest + PROMPT_HEADROOM) / 8) * 8)
+
+
+def build_model_config(cfg, text_tokenizer, instructions) -> vla_lib.VLAConfig:
+  """The network shapes of this run: the preset, resized for the tokenizer's
+  vocabulary and the data's prompts, with the attention mode the objective needs."""
   m = cfg.model
   base = vla_lib.preset(m.preset)
   dtype = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}.get(m.dtype)
@@ -121,7 +147,9 @@ def build_model_config(cfg, text_tokenizer) -> vla_lib.VLAConfig:
   llm = base.llm.replace(vocab_size=vocab, dtype=dtype, remat=m.remat, scan_layers=m.scan_layers)
   vision = tuple(v.replace(dtype=m.dtype, remat=m.remat) for v in base.vision)
   return base.replace(llm=llm, vision=vision, num_views=m.num_views, horizon=m.horizon,
-                      proprio_dim=8 if m.proprio else 0, film=m.film, attention=m.attention,
+                      proprio_dim=8 if m.proprio else 0, film=m.film,
+                      attention=ts.model_attention(cfg.objective.objective, m.attention),
+                      max_prompt_len=prompt_length(cfg, text_tokenizer, instructions),
                       bos_id=base.bos_id if text_tokenizer.bos_id is None else int(text_tokenizer.bos_id))
 
 
@@ -158,6 +186,13 @@ def _check_config(cfg) -> None:
                         f"{jax.process_count()} processes")
 
 
+def _warn_if_too_big_for_cpu(cfg) -> None:
+  if jax.default_backend() == "cpu" and cfg.model.preset in ("small", "openvla_7b") and jax.process_index() == 0:
+    print(f"note: no accelerator found (jax backend 'cpu'); the {cfg.model.preset!r} config needs a GPU or TPU "
+          f"to train in reasonable time. On a CPU use --config=configs/libero.py:mini (the laptop recipe, "
+          f"about an hour on 2 cores; see README) or :tiny (a smoke run).", file=sys.stderr, flush=True)
+
+
 def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int] = None) -> Dict[str, float]:
   """Trains (or resumes) and returns the last logged metrics.
 
@@ -167,6 +202,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   _check_config(cfg)
   workdir = os.path.abspath(workdir)
   os.makedirs(workdir, exist_ok=True)
+  _warn_if_too_big_for_cpu(cfg)
   mesh = sharding.make_mesh(cfg.mesh.data, cfg.mesh.fsdp, cfg.mesh.tensor)
   n_batch_shards = mesh.shape["data"] * mesh.shape["fsdp"]
   if cfg.train.batch_size % n_batch_shards:
@@ -188,11 +224,11 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   action_tok = ActionTokenizer.from_stats(stats["action"]["q01"], stats["action"]["q99"],
                                           binary_dims=stats["action"].get("gripper_dims", (6,)))
   text_tok = _build_text_tokenizer(cfg, workdir, iterator.instructions)
-  model_config = build_model_config(cfg, text_tok)
+  model_config = build_model_config(cfg, text_tok, iterator.instructions)
   text.check_vocab(text_tok, model_config)
   checkpoints.check_compatible(workdir, model_config.to_dict(), action_tok.to_dict())
   prompt_ids, prompt_valid = text.encode_prompts(text_tok, iterator.instructions, model_config.max_prompt_len,
-                                                 template=cfg.model.prompt_template)
+                                                 template=cfg.model.prompt_template, on_overflow="error")
   if jax.process_index() == 0:
     text_tok.save(checkpoints.meta_path(workdir, "text_tokenizer"))
     checkpoints.write_meta(workdir, {"config.json": _config_dict(cfg), "model_config.json": model_config.to_dict(),
@@ -247,7 +283,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   total = cfg.train.steps if max_steps is None else min(cfg.train.steps, max_steps)
   bar = tqdm(total=cfg.train.steps, initial=step0, desc="train", disable=jax.process_index() != 0,
              dynamic_ncols=True, mininterval=2.0)
-  history, last = [], {}
+  last = {}
   all_finite = jnp.ones((), bool)
   t_last, n_last = time.perf_counter(), step0
 
@@ -277,8 +313,10 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
         m["samples_per_s"] = (done - n_last) * cfg.train.batch_size / max(now - t_last, 1e-9)
         t_last, n_last = now, done
         m["step"] = done
-        history.append(m)
         last = m
+        if jax.process_index() == 0:  # appended as logged, so a killed run keeps its curve
+          with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
+            f.write(json.dumps(m) + "\n")
         if writer is not None:
           for k, v in m.items():
             if k != "step":
@@ -294,11 +332,6 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
     iterator.close() if hasattr(iterator, "close") else None
     if writer is not None:
       writer.close()
-  if jax.process_index() == 0 and history:
-    path = os.path.join(workdir, "metrics.jsonl")
-    with open(path, "a") as f:
-      for m in history:
-        f.write(json.dumps(m) + "\n")
   return last
 
 

@@ -47,9 +47,20 @@ class ObjectiveConfig:
     if self.unmasked_loss_weight < 0:
       raise ValueError(f"unmasked_loss_weight must be >= 0; got {self.unmasked_loss_weight}")
 
-  @property
-  def attention(self) -> str:
-    return "causal" if self.objective == "ar" else "prefix_causal_actions_bidirectional"
+
+
+def model_attention(objective: str, requested: str) -> str:
+  """The attention mode a model trained with `objective` must be built with.
+
+  The model config owns the attention mode (training and serving both read
+  it); the AR objective alone needs the causal action block, so it switches
+  the default to `causal` and refuses a contradicting request.
+  """
+  if objective != "ar":
+    return requested
+  if requested not in ("causal", "prefix_causal_actions_bidirectional"):
+    raise ValueError(f"objective='ar' trains a causal action block; model.attention={requested!r} contradicts it")
+  return "causal"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,13 +149,14 @@ def loss_fn(params, apply_fn: ApplyFn, batch: Dict[str, jax.Array], rng: jax.Arr
             tokenizer: ActionTokenizer, cfg: ObjectiveConfig):
   """Loss and metrics for one batch.
 
-  `apply_fn(params, batch, action_inputs [B, L], attention: str) -> logits [B, L, K]`.
+  `apply_fn(params, batch, action_inputs [B, L]) -> logits [B, L, K]`, with the
+  model's own attention mode (see `model_attention`).
   `batch["actions"]`: [B, H, D] float (raw; tokenized here), optional
   `batch["action_pad_mask"]` [B, H] bool (True = real step).
   """
   tokens = tokenizer.tokenize_chunk(batch["actions"])
   inputs, loss_mask = make_action_inputs(cfg, tokens, rng, tokenizer.mask_id)
-  logits = apply_fn(params, batch, inputs, cfg.attention)
+  logits = apply_fn(params, batch, inputs)
   weights = None
   if not cfg.loss_on_padded_actions and "action_pad_mask" in batch:
     d = tokenizer.action_dim
@@ -186,8 +198,9 @@ def make_train_step(apply_fn: ApplyFn, tokenizer: ActionTokenizer, cfg: Objectiv
 
 
 def vla_apply_fn(model) -> ApplyFn:
-  """Adapts a `models.vla.VLA` module to the `apply_fn` signature above."""
-  def apply(params, batch, action_inputs, attention):
+  """Adapts a `models.vla.VLA` module to the `apply_fn` signature above (the
+  attention mask is the one `model.config.attention` names)."""
+  def apply(params, batch, action_inputs):
     return model.apply({"params": params}, batch["images"], batch["view_valid"], batch["proprio"],
-                       batch["prompt_ids"], batch["prompt_valid"], action_inputs, attention)
+                       batch["prompt_ids"], batch["prompt_valid"], action_inputs)
   return apply

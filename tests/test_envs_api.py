@@ -44,10 +44,13 @@ def test_brax_wrapper(env):
     b.step(s, jnp.zeros((6,)))
 
 
-def test_generate_episodes_in_memory():
+def test_generate_episodes_in_memory(capsys):
   from ddvla_jax.envs.generate import generate_episodes
-  eps = generate_episodes("goal", 1, rng_seed=1, image_size=16)
+  eps = generate_episodes("goal", 1, rng_seed=1, image_size=16, progress=True)
   assert len(eps) == 10
+  shown = capsys.readouterr()
+  assert "generating 10 expert demos of the goal suite at 16 px" in shown.out
+  assert "10.0/10 tasks" in shown.err and "10 demos" in shown.err  # the bar counts tasks and kept demos
   for ep in eps:
     t = ep["action"].shape[0]
     assert ep["image"].shape == (t, 16, 16, 3) and ep["wrist_image"].shape == (t, 16, 16, 3)

@@ -176,3 +176,29 @@ def test_default_mjx_data_path_generates_caches_and_trains(tmp_path, cache_env):
   stamp = os.stat(demo_dir / "COMPLETE").st_mtime_ns
   run_module(TRAIN, *args[:1], f"--workdir={tmp_path / 'wd2'}", *args[2:], env=cache_env)
   assert os.stat(demo_dir / "COMPLETE").st_mtime_ns == stamp  # reused, not regenerated
+
+
+def test_prompt_length_is_derived_from_the_data_and_never_cuts_a_training_prompt():
+  """`model.max_prompt_len=0` sizes the prompt to the longest templated
+  training instruction (+ headroom): tiny's fixed 24 once cut every spatial
+  prompt (29 ids with the template) before "... on the plate"."""
+  sys.path.insert(0, str(REPO))
+  from configs import libero
+  from ddvla_jax import text
+  from ddvla_jax import train as train_lib
+  from ddvla_jax.envs import tasks
+  from ddvla_jax.train import TrainingError
+  instructions = [t.instruction for s in tasks.SUITES for t in tasks.get_suite(s).tasks]
+  for variant in ("tiny", "small"):
+    cfg = libero.get_config(variant)
+    tok = text.BuiltinTextTokenizer.build_for_prompts(instructions, template=cfg.model.prompt_template)
+    longest = text.longest_prompt(tok, instructions, cfg.model.prompt_template)
+    assert longest > 24  # the spatial prompts: tiny's old fixed 24 cut their "... on the plate"
+    n = train_lib.prompt_length(cfg, tok, instructions)
+    assert longest + train_lib.PROMPT_HEADROOM <= n < longest + train_lib.PROMPT_HEADROOM + 8
+    ids, valid = text.encode_prompts(tok, instructions, n, template=cfg.model.prompt_template, on_overflow="error")
+    full = [tok.encode(text.format_prompt(i, cfg.model.prompt_template)) for i in instructions]
+    assert [list(r[v]) for r, v in zip(ids, valid)] == full
+    cfg.model.max_prompt_len = longest - 1
+    with pytest.raises(TrainingError, match="would cut the longest training prompt"):
+      train_lib.prompt_length(cfg, tok, instructions)

@@ -24,9 +24,10 @@ def _task(seed=0):
   return prompts, actions
 
 
-def _setup(objective="diffusion", lr=3e-3, steps=200):
+def _setup(objective="diffusion", lr=3e-3, steps=200, attention="prefix_causal_actions_bidirectional"):
   cfg = vla_lib.VLAConfig(llm=llama_lib.LlamaConfig.tiny(), vision=(), num_views=1, proprio_dim=0,
-                          horizon=H, max_prompt_len=PROMPT)
+                          horizon=H, max_prompt_len=PROMPT,
+                          attention=ts.model_attention(objective, attention))
   model = vla_lib.VLA(cfg)
   params = nn.unbox(vla_lib.init_params(cfg, jax.random.key(0)))
   tok = ActionTokenizer.from_stats(-np.ones(7), np.ones(7))
@@ -128,3 +129,21 @@ def test_unmasked_loss_weight_and_bad_config():
   l1, m1 = ts.loss_fn(state.params, apply, batch, jax.random.key(0), tok,
                       ts.ObjectiveConfig(unmasked_loss_weight=0.5))
   assert float(l1) > float(l0) and float(m1["loss"]) == pytest.approx(float(l0))
+
+
+def test_training_uses_the_model_configs_attention():
+  """The model config owns the attention mode: a full_bidirectional model
+  trains with that mask (the step once always used the objective's mask)."""
+  prompts, actions = _task()
+  cfg, model, tok, state, _ = _setup(steps=1)
+  full = vla_lib.VLA(cfg.replace(attention="full_bidirectional"))
+  batch = _batch(prompts, actions, np.arange(4))
+  rng, ocfg = jax.random.key(0), ts.ObjectiveConfig()
+  l_default, _ = ts.loss_fn(state.params, ts.vla_apply_fn(model), batch, rng, tok, ocfg)
+  l_full, _ = ts.loss_fn(state.params, ts.vla_apply_fn(full), batch, rng, tok, ocfg)
+  assert float(l_full) != pytest.approx(float(l_default), rel=1e-6)
+  # The AR objective alone switches to causal, and refuses a contradicting mode.
+  assert ts.model_attention("ar", "prefix_causal_actions_bidirectional") == "causal"
+  assert ts.model_attention("diffusion", "full_bidirectional") == "full_bidirectional"
+  with pytest.raises(ValueError, match="full_bidirectional"):
+    ts.model_attention("ar", "full_bidirectional")

@@ -98,57 +98,81 @@ class Expert:
     return a, ExpertState(phase=phase, t_in=t_in)
 
 
-def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=None):
-  """Runs the expert on a batch inside one lax.scan.
+def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=None, progress=None):
+  """Runs the expert on a batch.
 
   Returns (final EnvState, trajectory dict or None). With record=True the
   trajectory holds images [T, B, V, H, W, 3], proprio [T, B, 8] (the obs the
   action was taken from), joint_state [T, B, 7] (arm joints), actions [T, B, 7]
-  and done [T, B] (done *before* the step, i.e. padding to drop).
+  and done [T, B] (done *before* the step, i.e. padding to drop), recorded in
+  segments of a few control steps (one compiled `lax.scan` reused), calling
+  `progress(steps_done)` after each so that long CPU runs show movement.
+  Without record the batch runs in one while loop that stops once all are done.
   """
   expert = expert or Expert(env)
   task_ids = jnp.asarray(task_ids, jnp.int32)
+  init_ids = jnp.asarray(init_ids, jnp.int32)
   if max_steps is None:
     max_steps = int(np.max(env.max_steps(np.asarray(task_ids))))
-  fn = _rollout_fn(env, expert, int(max_steps), bool(record))
-  return fn(task_ids, jnp.asarray(init_ids, jnp.int32), expert.tables)
+  max_steps = int(max_steps)
+  init_fn, seg_fn, run_fn = _rollout_fns(env, expert, max_steps)
+  if not record:
+    return run_fn(task_ids, init_ids, expert.tables)
+  # The largest segment <= 25 steps that divides the limit: every segment is the
+  # same compiled scan and the episode ends exactly at max_steps.
+  seg = next(d for d in range(min(25, max_steps), 0, -1) if max_steps % d == 0)
+  carry = init_fn(task_ids, init_ids)
+  parts = []
+  for i in range(max_steps // seg):
+    carry, out = seg_fn(carry, expert.tables, seg)
+    parts.append(out)
+    if progress is not None:
+      progress((i + 1) * seg)
+  traj = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
+  return carry[0], traj
 
 
 _FN_CACHE = {}
 
 
-def _rollout_fn(env, expert, max_steps, record):
-  key = (id(env), max_steps, record)
+def _rollout_fns(env, expert, max_steps):
+  """(init_fn, seg_fn, run_fn) for one env/expert pair, compiled once each."""
+  key = (id(env), id(expert), max_steps)
   if key in _FN_CACHE:
     return _FN_CACHE[key]
 
+  def body(tables, carry, record):
+    state, es = carry
+    a, es = expert._act(state, es, tables)
+    new = env.step(state, a)
+    out = None
+    if record:
+      out = dict(images=state.obs["images"], proprio=state.obs["proprio"], actions=a,
+                 done=state.done, joint_state=state.data.qpos[:, env.ridx.arm_qadr])
+    return (new, es), out
+
   @jax.jit
-  def fn(task_ids, init_ids, tables):
+  def init_fn(task_ids, init_ids):
     state = env.reset(jax.random.PRNGKey(0), task_ids, init_ids)
-    es = expert.init(state)
+    return state, expert.init(state)
 
-    def body(carry, _):
-      state, es = carry
-      a, es = expert._act(state, es, tables)
-      new = env.step(state, a)
-      out = None
-      if record:
-        out = dict(images=state.obs["images"], proprio=state.obs["proprio"], actions=a,
-                   done=state.done, joint_state=state.data.qpos[:, env.ridx.arm_qadr])
-      return (new, es), out
+  @functools.partial(jax.jit, static_argnums=2)
+  def seg_fn(carry, tables, n):
+    return jax.lax.scan(lambda c, _: body(tables, c, True), carry, None, length=n)
 
-    if not record:  # stop as soon as every episode is done
-      def cond(c):
-        return (c[2] < max_steps) & ~jnp.all(c[0].done)
+  @jax.jit
+  def run_fn(task_ids, init_ids, tables):  # stop as soon as every episode is done
+    state, es = init_fn(task_ids, init_ids)
 
-      def wbody(c):
-        (state, es), _ = body((c[0], c[1]), None)
-        return state, es, c[2] + 1
+    def cond(c):
+      return (c[2] < max_steps) & ~jnp.all(c[0].done)
 
-      state, es, _ = jax.lax.while_loop(cond, wbody, (state, es, jnp.int32(0)))
-      return state, None
-    (state, es), traj = jax.lax.scan(body, (state, es), None, length=max_steps)
-    return state, traj
+    def wbody(c):
+      (state, es), _ = body(tables, (c[0], c[1]), False)
+      return state, es, c[2] + 1
 
-  _FN_CACHE[key] = fn
-  return fn
+    state, es, _ = jax.lax.while_loop(cond, wbody, (state, es, jnp.int32(0)))
+    return state, None
+
+  _FN_CACHE[key] = (init_fn, seg_fn, run_fn)
+  return _FN_CACHE[key]

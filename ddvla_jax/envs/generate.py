@@ -16,12 +16,22 @@ import numpy as np
 EPISODE_KEYS = ("image", "wrist_image", "state", "action", "language_instruction")
 
 
-def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False):
+def suite_names(spec: str) -> tuple:
+  """'spatial' -> ('spatial',); 'spatial,goal' -> both; 'all' -> the four suites."""
+  from ddvla_jax.envs.tasks import SUITES
+  names = SUITES if spec == "all" else tuple(s.strip() for s in str(spec).split(",") if s.strip())
+  bad = [s for s in names if s not in SUITES]
+  if bad or not names:
+    raise ValueError(f"unknown suite(s) {bad or [spec]}: use one of {SUITES}, a comma-separated list, or 'all'")
+  return names
+
+
+def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progress=None):
   import jax
   from ddvla_jax.envs import expert as expert_lib
   tids = np.full((len(init_ids),), task_id, np.int32)
   state, traj = expert_lib.run_expert(env, tids, np.asarray(init_ids, np.int32), record=True,
-                                      expert=expert)
+                                      expert=expert, progress=progress)
   traj = jax.device_get(traj)
   success = np.asarray(state.success)
   steps = np.asarray(state.steps)
@@ -47,17 +57,30 @@ def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False):
 
 def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, variant=None, progress=True,
                    stats=None):
-  from ddvla_jax.envs import expert as expert_lib
-  from ddvla_jax.envs import suite as suite_lib
   if episodes_per_task <= 0:
     raise ValueError(f"episodes_per_task must be positive, got {episodes_per_task}")
+  for name in suite_names(suite):
+    yield from _iter_suite_episodes(name, episodes_per_task, rng_seed, image_size, variant, progress, stats)
+
+
+def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, variant, progress, stats):
+  import jax
+  from ddvla_jax.envs import expert as expert_lib
+  from ddvla_jax.envs import suite as suite_lib
   env = suite_lib.make_env(suite, variant, image_size=image_size, seed=rng_seed)
   expert = expert_lib.Expert(env)
   n_init = env.num_inits
-  bar = None
+  bar, tick = None, None
   if progress:
     from tqdm import tqdm
-    bar = tqdm(total=env.num_tasks * episodes_per_task, desc=f"mjx {suite} demos", unit="ep")
+    backend = jax.default_backend()
+    print(f"generating {env.num_tasks * episodes_per_task} expert demos of the {suite} suite at {image_size} px "
+          f"on {backend} (cached once); the first task also compiles the expert and renderer"
+          + (" (a few minutes on a CPU)" if backend == "cpu" else ""), flush=True)
+    # Progress in tasks, moved every few control steps so a CPU run shows a rate at once.
+    bar = tqdm(total=env.num_tasks, desc=f"mjx {suite} demos", unit="task",
+               bar_format="{l_bar}{bar}| {n:.1f}/{total} tasks [{elapsed}<{remaining}{postfix}]")
+  kept = 0
   for t in range(env.num_tasks):
     # Init states beyond the 50 of the table come from envs with shifted seeds.
     done = 0
@@ -67,14 +90,19 @@ def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, variant=None,
                                                        seed=rng_seed + 7919 * seed_off)
       ex = expert if seed_off == 0 else expert_lib.Expert(e)
       want = min(n_init, episodes_per_task - done)
-      eps, succ = _episodes_for_task(e, ex, t, np.arange(want))
+      limit = int(np.max(e.max_steps(np.full((1,), t, np.int32))))
+      if bar is not None and seed_off == 0:
+        base = bar.n
+        tick = lambda k, base=base, limit=limit: bar.update(base + k / limit - bar.n)
+      eps, succ = _episodes_for_task(e, ex, t, np.arange(want), progress=tick if seed_off == 0 else None)
       if stats is not None:
         stats.setdefault(env.task_names[t], []).extend(succ.tolist())
       for ep in eps:
         done += 1
-        if bar is not None:
-          bar.update(1)
+        kept += 1
         yield ep
+      if bar is not None:
+        bar.set_postfix_str(f"{kept} demos")
       seed_off += 1
       if seed_off > 4 and done == 0:
         raise RuntimeError(f"expert never succeeds on {suite}/{env.task_names[t]}")
@@ -101,7 +129,7 @@ def write_video(path: str, frames, fps: int = 20):
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--suite", required=True, choices=["spatial", "object", "goal", "long"])
+  p.add_argument("--suite", required=True, help="spatial | object | goal | long, a comma list, or all")
   p.add_argument("--episodes-per-task", type=int, default=50)
   p.add_argument("--out", required=True)
   p.add_argument("--image-size", type=int, default=128)
@@ -111,6 +139,10 @@ def main(argv=None):
   p.add_argument("--video", action="store_true", help="also write one gif per task to OUT/videos")
   p.add_argument("--name", default=None, help="dataset name (default mjx_<suite>)")
   args = p.parse_args(argv)
+  try:
+    suite_names(args.suite)
+  except ValueError as e:
+    p.error(str(e))
   from ddvla_jax.data import rlds
   os.makedirs(args.out, exist_ok=True)
   vid_dir = os.path.join(args.out, "videos")
@@ -127,7 +159,7 @@ def main(argv=None):
                     np.stack([ep["image"], ep["wrist_image"]], 1))
       yield ep
 
-  path = rlds.write_episodes(args.out, episodes(), name=args.name or f"mjx_{args.suite}",
+  path = rlds.write_episodes(args.out, episodes(), name=args.name or f"mjx_{args.suite.replace(',', '_')}",
                              image_size=args.image_size)
   print(f"wrote {path}")
 

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from ddvla_jax.envs._mjx import mjx
 
 from ddvla_jax.envs import robot, scene, tasks as tasks_lib
 

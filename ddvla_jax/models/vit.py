@@ -192,6 +192,12 @@ def tiny(kind: str = "siglip", **overrides) -> ViTConfig:
   return ViTConfig(**{**base, **overrides})
 
 
+def mini(kind: str = "siglip", **overrides) -> ViTConfig:
+  """The laptop recipe's tower: 64x64 images, patch 8 (64 patches), d 96 x 4 layers (~0.35M)."""
+  return tiny(kind, **{**dict(image_size=64, hidden_size=96, intermediate_size=256, num_layers=4,
+                              num_heads=3), **overrides})
+
+
 # ----------------------------------------------------------------------------- preprocessing
 
 def preprocess(images, kind: str) -> jax.Array:

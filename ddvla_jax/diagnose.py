@@ -1,0 +1,123 @@
+"""Held-out action-token accuracy: does the policy predict the expert's next chunk?
+
+    python -m ddvla_jax.diagnose --workdir=DIR --suite=spatial [--episodes_per_task=5] [--demo_seed=2]
+
+Fresh expert demos (init seed `demo_seed`: neither the training demos' seed nor
+the seed-0 evaluation tables) are fed to the shipped `Policy.infer` at every
+`stride`-th step; its decoded chunk is compared with the expert's next H
+actions as tokens (exact bin, per dimension) and as actions (mean absolute
+error in action units). High held-out accuracy with low closed-loop success
+points at compounding error or open-loop chunking (try `eval --replan=k`); low
+accuracy points at the model, the data or the recipe.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import Any, Dict, List, Sequence
+
+import numpy as np
+
+
+def chunk_target(actions: np.ndarray, t: int, horizon: int) -> np.ndarray:
+  """`actions [T, D]` -> the chunk `[H, D]` starting at step t, padded past the end
+  by repeating the last action (the training pipeline's padding)."""
+  idx = np.minimum(np.arange(t, t + horizon), len(actions) - 1)
+  return actions[idx]
+
+
+def heldout_rows(episodes: Sequence[Dict[str, Any]], horizon: int, stride: int = 10):
+  """Observation rows and target chunks from episodes (numpy dicts as
+  `envs.generate.generate_episodes` returns them).
+
+  Returns (images [N, V, S, S, 3] uint8, proprio [N, 8] float32, instructions
+  list[str] of N, targets [N, H, D] float32, episode index [N] int).
+  """
+  if stride < 1:
+    raise ValueError(f"stride must be >= 1; got {stride}")
+  imgs, prop, instr, tgt, epi = [], [], [], [], []
+  for e, ep in enumerate(episodes):
+    views = [ep["image"]] + ([ep["wrist_image"]] if "wrist_image" in ep else [])
+    for t in range(0, len(ep["action"]), stride):
+      imgs.append(np.stack([v[t] for v in views]))
+      prop.append(ep["state"][t])
+      instr.append(ep["language_instruction"])
+      tgt.append(chunk_target(np.asarray(ep["action"], np.float32), t, horizon))
+      epi.append(e)
+  if not imgs:
+    raise ValueError("no held-out rows: the episodes are empty")
+  return np.stack(imgs), np.stack(prop).astype(np.float32), instr, np.stack(tgt), np.asarray(epi)
+
+
+def heldout_accuracy(policy, episodes: Sequence[Dict[str, Any]], stride: int = 10, batch_size: int = 64,
+                     seed: int = 0) -> Dict[str, Any]:
+  """Token accuracy and action error of `policy` on held-out expert windows,
+  overall and per instruction. Uses `policy.infer` (the serving path)."""
+  import jax
+  images, proprio, instructions, targets, _ = heldout_rows(episodes, policy.horizon, stride)
+  tok = policy.action_tokenizer
+  n, h, d = targets.shape
+  pred_tokens, pred_actions = [], []
+  for s in range(0, n, batch_size):
+    sl = slice(s, min(s + batch_size, n))
+    obs = {"images": images[sl], "proprio": proprio[sl], "instruction": instructions[sl]}
+    actions, tokens, _ = policy.infer(obs, jax.random.key(seed + s), return_trace=True)
+    pred_tokens.append(np.asarray(tokens))
+    pred_actions.append(np.asarray(actions))
+  pred_tokens = np.concatenate(pred_tokens).reshape(n, h, d)
+  pred_actions = np.concatenate(pred_actions)
+  target_tokens = np.asarray(tok.tokenize_chunk(targets)).reshape(n, h, d)
+  hit = pred_tokens == target_tokens                       # [N, H, D]
+  err = np.abs(pred_actions - targets)                     # [N, H, D]
+
+  def summary(sel) -> Dict[str, Any]:
+    return {"rows": int(sel.sum()), "token_accuracy": float(hit[sel].mean()),
+            "token_accuracy_per_dim": hit[sel].mean(axis=(0, 1)).round(4).tolist(),
+            "first_action_token_accuracy": float(hit[sel][:, 0].mean()),
+            "action_abs_error_per_dim": err[sel].mean(axis=(0, 1)).round(5).tolist()}
+
+  names = np.asarray(instructions)
+  per = {str(i): summary(names == i) for i in sorted(set(instructions))}
+  return {"overall": summary(np.ones(n, bool)), "per_instruction": per, "stride": stride,
+          "horizon": h, "episodes": len(episodes), "checkpoint_step": policy.step}
+
+
+def main(argv=None) -> int:
+  import argparse
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--workdir", required=True)
+  p.add_argument("--step", type=int, default=None)
+  p.add_argument("--suite", default="spatial", help="spatial | object | goal | long, a comma list, or all")
+  p.add_argument("--episodes_per_task", type=int, default=5)
+  p.add_argument("--demo_seed", type=int, default=2, help="held-out init seed (0: evaluation tables, 1: demos)")
+  p.add_argument("--stride", type=int, default=10, help="query every k-th step of each demo")
+  p.add_argument("--out", default=None, help="JSON output (default WORKDIR/eval/heldout_<suite>_step<N>.json)")
+  args = p.parse_args(argv)
+  if args.demo_seed in (0, 1):
+    p.error(f"--demo_seed={args.demo_seed} is not held out (0: evaluation tables, 1: training demos)")
+  from ddvla_jax import checkpoints
+  from ddvla_jax.envs import generate
+  from ddvla_jax.policy import Policy
+  try:
+    generate.suite_names(args.suite)
+    policy = Policy.from_checkpoint(args.workdir, step=args.step)
+    size = int(checkpoints.read_meta(args.workdir, "config.json")["data"].get("render_size", 128))
+  except (ValueError, FileNotFoundError, checkpoints.CheckpointError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  episodes = generate.generate_episodes(args.suite, args.episodes_per_task, args.demo_seed, size, progress=True)
+  result = heldout_accuracy(policy, episodes, stride=args.stride)
+  result.update(suite=args.suite, demo_seed=args.demo_seed)
+  out = args.out or os.path.join(args.workdir, "eval", f"heldout_{args.suite}_step{policy.step}.json")
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  with open(out, "w") as f:
+    json.dump(result, f, indent=2)
+  o = result["overall"]
+  print(f"held-out token accuracy {100 * o['token_accuracy']:.1f}% (first action {100 * o['first_action_token_accuracy']:.1f}%, "
+        f"{o['rows']} windows of {len(episodes)} demos); per dim {o['token_accuracy_per_dim']} -> {out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
