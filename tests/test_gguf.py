@@ -311,6 +311,22 @@ def test_mismatched_tensors_are_listed_in_one_error(tmp_path):
   G.load_gguf_llama(str(good), config=cfg.replace(scan_layers=True, dtype="bfloat16"))  # layout: free
 
 
+def test_bad_files_fail_with_one_line(tmp_path):
+  bad = tmp_path / "notes.gguf"
+  bad.write_text("not a gguf file\n")
+  with pytest.raises(common.WeightImportError, match="notes.gguf: not a readable GGUF file"):
+    G.load_gguf_llama(str(bad))
+  with pytest.raises(FileNotFoundError, match="is not a file"):
+    G.read_gguf(str(tmp_path / "absent.gguf"))
+  cfg = _config()
+  path = tmp_path / "cut.gguf"
+  write_gguf(path, cfg, _hf_state(cfg))
+  data = path.read_bytes()
+  path.write_bytes(data[: len(data) // 2])  # tensor data cut off
+  with pytest.raises(common.WeightImportError, match="not a readable GGUF file"):
+    G.read_gguf(str(path))
+
+
 @pytest.mark.parametrize("meta,extra,match", [
     ({"general.architecture": "qwen2"}, None, "general.architecture 'qwen2' is not 'llama'"),
     ({"llama.expert_count": 8}, None, r"expert_count=8 \(MoE\)"),

@@ -116,7 +116,10 @@ def read_gguf(path: str) -> GGUFCheckpoint:
   gguf = _gguf()
   if not os.path.isfile(path):
     raise FileNotFoundError(f"read_gguf: {path!r} is not a file")
-  reader = gguf.GGUFReader(path)
+  try:
+    reader = gguf.GGUFReader(path)
+  except (ValueError, OSError) as e:  # bad magic, truncated file, unsupported GGUF version
+    raise common.WeightImportError(f"{path}: not a readable GGUF file ({e})") from e
   metadata = {}
   for key, field in reader.fields.items():
     if key.startswith("GGUF."):  # header bookkeeping (version, counts), not model metadata
