@@ -206,6 +206,8 @@ def test_config_from_hf_reads_both_rope_generations():
   legacy = WL.config_from_hf({**HF_BASE, "rope_scaling": {"type": "linear", "factor": 2.0}})
   assert legacy.rope_scaling == L.RopeScaling("linear", 2.0)
   assert WL.config_from_hf({**HF_BASE, "rope_scaling": None}).rope_scaling is None
+  no_orig = {k: v for k, v in LLAMA3.items() if k != "original_max_position_embeddings"}
+  assert WL.config_from_hf({**HF_BASE, "rope_scaling": no_orig}).rope_scaling.original_max_position == 2048
 
 
 def test_load_hf_llama_checks_the_config_json_beside_the_weights(tmp_path):

@@ -72,6 +72,9 @@ def _hf_rope(hf: Mapping[str, Any]):
   if kind not in ROPE_SCALING_TYPES:
     return theta, None, (f"rope_scaling type {kind!r} is not implemented (supported: "
                          f"{', '.join(ROPE_SCALING_TYPES)})")
+  if kind == "llama3" and "original_max_position_embeddings" not in scaling and \
+      "max_position_embeddings" in hf:  # transformers' fallback for the pretraining context
+    scaling = {**scaling, "original_max_position_embeddings": hf["max_position_embeddings"]}
   try:
     return theta, RopeScaling.from_hf(scaling), None
   except ValueError as e:
