@@ -425,6 +425,7 @@ def test_tiny_gguf_logits_match_transformers_gguf_loading(tmp_path):
 PROMPTS = ["Pick up the black bowl between the plate and the ramekin and place it on the plate.",
            "<|im_start|>user\nWhat action should the robot take to open the top drawer?<|im_end|>\n"
            "<|im_start|>assistant\n",
+           "Move 3 cm to the left, then 12 cm up, by 2018-01-22.",
            "The capital of France is"]
 
 
@@ -459,7 +460,7 @@ def test_smollm2_gguf_matches_transformers():
     assert rel <= 1e-4, (prompt, rel)
 
   # Greedy continuation of 20 tokens.
-  prompt = tok.encode(PROMPTS[2])
+  prompt = tok.encode(PROMPTS[-1])
   n_new = 20
   with torch.no_grad():
     ref = model.generate(torch.tensor([prompt]), max_new_tokens=n_new, min_new_tokens=n_new,
