@@ -125,7 +125,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   print(f"loaded {args.workdir} step {policy.step} in {load_s:.1f} s; compiling buckets {list(server.batcher.buckets)} "
         f"for images {server.image_shape}", flush=True)
   t = time.perf_counter()
-  server.compile_times = server.batcher.compile()
+  server.compile_times = server.batcher.compile()  # also sent in the metadata
   per = ", ".join(f"{b}: {s:.1f} s" for b, s in server.compile_times.items())
   print(f"compiled in {time.perf_counter() - t:.1f} s ({per})", flush=True)
   if args.host not in ("127.0.0.1", "localhost", "::1"):

@@ -21,7 +21,6 @@ import time
 import urllib.error
 import urllib.request
 
-import flax.linen as nn
 import jax
 import numpy as np
 import pytest
@@ -29,13 +28,10 @@ import websockets
 from websockets.sync.client import connect
 
 from _fixtures import REPO
-from ddvla_jax import checkpoints, decoding, text
-from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.policy import Policy
 from ddvla_jax.serving import wire
-from ddvla_jax.serving.batcher import Request
+from ddvla_jax.serving.demo import write_random_workdir
 from ddvla_jax.serving.server import PolicyServer
-from ddvla_jax.tokenizer import ActionTokenizer
 
 openpi_client = pytest.importorskip(
     "openpi_client.websocket_client_policy",
@@ -48,27 +44,10 @@ STEP = 7
 S = 32  # tiny preset image size
 
 
-def _write_checkpoint(wd):
-  """A self-contained tiny workdir (meta/ + one orbax step) with random params, as train.py lays it out."""
-  cfg = vla_lib.preset("tiny", horizon=2)
-  params = nn.unbox(vla_lib.init_params(cfg, jax.random.key(0)))
-  low = np.array([-0.5, -0.5, -0.5, -0.2, -0.2, -0.2, -1.0])
-  tok = ActionTokenizer.from_stats(low, -low)
-  stats = {"proprio": {"q01": [-1.0] * 8, "q99": [1.0] * 8, "mask": [True] * 8}}
-  text.BuiltinTextTokenizer.build_for_prompts(INSTR).save(checkpoints.meta_path(wd, "text_tokenizer"))
-  decode = decoding.DecodeConfig(steps=4).to_dict()
-  checkpoints.write_meta(wd, {"config.json": {"model": {}, "decode": decode, "data": {}},
-                              "model_config.json": cfg.to_dict(), "action_tokenizer.json": tok.to_dict(),
-                              "norm_stats.json": stats})
-  ckpt = checkpoints.Checkpointer(wd, async_save=False)
-  ckpt.save(STEP, params, {"unused": np.zeros(1, np.float32)}, {"step": STEP})
-  ckpt.close()
-
-
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
   wd = str(tmp_path_factory.mktemp("serve_wd"))
-  _write_checkpoint(wd)
+  write_random_workdir(wd, "tiny", step=STEP, instructions=INSTR, decode_steps=4, horizon=2)
   return wd
 
 
@@ -243,6 +222,23 @@ def test_every_bad_request_gets_an_error_and_the_next_good_one_succeeds(server, 
     np.testing.assert_array_equal(wire.unpackb(ws.recv())["actions"], want)
 
 
+def test_prompt_truncation_is_reported_and_the_queue_is_bounded(server, policy):
+  from ddvla_jax.serving.batcher import Batcher, Overloaded
+  srv = PolicyServer(policy, port=0, buckets=(4,), prompt_overflow="truncate", executables=server.batcher.executables)
+  long = _obs(0, prompt="pick up the red block " * 10)
+  req, extras = srv.parse_request(wire.packb(long))
+  assert extras["prompt_truncated"] is True and bool(req.prompt_valid.all())
+  short_req, short_extras = srv.parse_request(wire.packb(_obs(0)))
+  assert "prompt_truncated" not in short_extras and not bool(short_req.prompt_valid.all())
+  assert srv.batcher.infer_many([req]).shape == (1, 2, 7)
+  b = Batcher(policy, (S, S), buckets=(4,), max_pending=1)  # never started: requests stay queued
+  b.submit(short_req)
+  with pytest.raises(Overloaded, match=r"server overloaded: 1 requests already queued \(max_pending=1\)"):
+    b.submit(short_req)
+  with pytest.raises(ValueError, match="prompt_overflow='cut' is not one of"):
+    PolicyServer(policy, prompt_overflow="cut")
+
+
 def test_oversize_message_closes_with_1009_and_others_are_served(server, policy):
   with connect(f"ws://127.0.0.1:{server.port}", compression=None) as ws:
     ws.recv()
@@ -369,7 +365,8 @@ def test_cli_serves_and_sigterm_drains_in_flight_requests(workdir, policy):
     assert _get(f"http://127.0.0.1:{port}/healthz") == (200, "OK\n")
     obs = [_obs(i, seed=i) for i in range(3)]
     clients = [Client("127.0.0.1", port) for _ in range(4)]  # the 4th stays idle, so the batch waits
-    assert clients[0].get_server_metadata()["checkpoint_step"] == STEP
+    meta = clients[0].get_server_metadata()
+    assert meta["checkpoint_step"] == STEP and set(meta["compile_s"]) == {"4"}
     replies = [None] * 3
     threads = [threading.Thread(target=lambda i=i: replies.__setitem__(i, clients[i].infer(obs[i]))) for i in range(3)]
     for t in threads:

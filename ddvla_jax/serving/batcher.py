@@ -150,8 +150,14 @@ class Batcher:
     if fn is None:  # not compiled ahead (tests, library use): compile now
       fn = self._compiled[b] = self._fn.lower(self.policy.params, *self._shapes(b)).compile()
     out = np.asarray(fn(self.policy.params, *args), np.float32)
-    self.stats["padded_rows"] += b - n
+    with self._cv:
+      self.stats["padded_rows"] += b - n
     return out[:n]
+
+  def snapshot(self) -> Dict[str, object]:
+    """A consistent copy of `stats` (safe from any thread)."""
+    with self._cv:
+      return dict(self.stats, batch_sizes=dict(self.stats["batch_sizes"]))
 
   # ----------------------------------------------------------- the queue
   def submit(self, request: Request) -> concurrent.futures.Future:
@@ -232,15 +238,17 @@ class Batcher:
           continue
         actions = self.infer_many([r for r, _ in live])
       except Exception as e:  # a failed call fails its batch, not the server
-        self.stats["errors"] += 1
+        with self._cv:
+          self.stats["errors"] += 1
         for _, f in live:
           f.set_exception(e)
       else:
         t1 = time.monotonic()
         n = len(live)
-        self.stats["requests"] += n
-        self.stats["batches"] += 1
-        self.stats["batch_sizes"][n] += 1
+        with self._cv:
+          self.stats["requests"] += n
+          self.stats["batches"] += 1
+          self.stats["batch_sizes"][n] += 1
         for i, (r, f) in enumerate(live):
           f.set_result((actions[i], {"batch_size": n, "padded_batch_size": self.bucket_for(n),
                                      "queue_ms": 1000 * (t0 - r.submitted), "infer_ms": 1000 * (t1 - t0)}))

@@ -134,6 +134,7 @@ class PolicyServer:
         "decoder": p.decoder, "decode_config": p.decode_config.to_dict(), "checkpoint_step": p.step,
         "batch_buckets": list(self.batcher.buckets), "max_wait_ms": 1000 * self.batcher.max_wait_s,
         "max_message_bytes": self.max_message_bytes,
+        "compile_s": {str(b): round(t, 3) for b, t in self.compile_times.items()},  # str keys: msgpack maps
     }
 
   # ------------------------------------------------------------- parsing
@@ -215,7 +216,7 @@ class PolicyServer:
     return None
 
   def stats(self) -> Dict[str, Any]:
-    b = self.batcher.stats
+    b = self.batcher.snapshot()
     return dict(self.counters, open_connections=self._open, pending=self.batcher.pending(), in_flight=self._in_flight, draining=self.draining,
                 batches=b["batches"], batched_requests=b["requests"], padded_rows=b["padded_rows"],
                 batch_sizes={str(k): v for k, v in sorted(b["batch_sizes"].items())})
@@ -242,6 +243,11 @@ class PolicyServer:
           except (RequestError, Overloaded, Closed) as e:
             self.counters["bad_requests" if isinstance(e, RequestError) else "errors"] += 1
             await ws.send(f"{'bad request' if isinstance(e, RequestError) else 'unavailable'}: {e}")
+            continue
+          except Exception as e:  # a bug in parsing must not take the connection down silently
+            self.counters["errors"] += 1
+            log.exception("could not parse a request")
+            await ws.send(f"internal error while parsing the request: {type(e).__name__}: {e}")
             continue
           try:
             actions, info = await asyncio.wrap_future(fut)
