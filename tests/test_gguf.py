@@ -327,6 +327,23 @@ def test_bad_files_fail_with_one_line(tmp_path):
     G.read_gguf(str(path))
 
 
+def test_a_type_the_gguf_package_cannot_decode_is_named(tmp_path, monkeypatch):
+  cfg = _config()
+  path = tmp_path / "q.gguf"
+  write_gguf(path, cfg, _hf_state(cfg), {"ffn_up": Q.Q4_1})
+  real = gguf.quants.dequantize
+
+  def no_q4_1(data, qtype):  # stands in for a type newer than the installed gguf package
+    if qtype == Q.Q4_1:
+      raise NotImplementedError("Dequantization for Q4_1 is not yet implemented")
+    return real(data, qtype)
+
+  monkeypatch.setattr(gguf.quants, "dequantize", no_q4_1)
+  with pytest.raises(common.WeightImportError,
+                     match=r"tensor blk\.\d\.ffn_up\.weight has GGML type Q4_1, which the gguf package"):
+    G.load_gguf_llama(str(path))
+
+
 @pytest.mark.parametrize("meta,extra,match", [
     ({"general.architecture": "qwen2"}, None, "general.architecture 'qwen2' is not 'llama'"),
     ({"llama.expert_count": 8}, None, r"expert_count=8 \(MoE\)"),

@@ -217,7 +217,7 @@ def config_from_gguf(ckpt: GGUFCheckpoint, **overrides) -> LlamaConfig:
             num_layers=int(m["llama.block_count"]), num_heads=heads,
             num_kv_heads=int(m.get("llama.attention.head_count_kv", heads)), head_dim=head_dim,
             rope_theta=float(m.get("llama.rope.freq_base", 10000.0)),
-            # GGUF stores eps as float32; round-trip through it to the value the model was trained with.
+            # GGUF stores eps as float32 (1e-5 -> 9.99999975e-06); its shortest decimal is the value written.
             rms_norm_eps=float(np.format_float_positional(
                 np.float32(m.get("llama.attention.layer_norm_rms_epsilon", 1e-5)), unique=True)),
             rope_scaling=scaling, tie_embeddings="output.weight" not in ckpt.tensors)
