@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
+import json
 import logging
 import signal
 import socket
@@ -63,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--max_message_mb", type=float, default=4.0, help="largest request frame; bigger closes with 1009")
   p.add_argument("--max_clients", type=int, default=32, help="concurrent connections; more get HTTP 503")
   p.add_argument("--drain_timeout_s", type=float, default=30.0, help="on SIGTERM, time given to in-flight requests")
+  p.add_argument("--decode", action="append", default=[], metavar="FIELD=VALUE",
+                 help="override a decoder setting of the checkpoint, repeatable (steps=4, ranking=random, "
+                      "tau0=0, decoder=ar, ...); values are JSON, else strings")
   p.add_argument("--log_level", default="INFO", help="logging level")
   return p
 
@@ -94,6 +99,20 @@ async def serve_until_signal(server, on_ready: Optional[Callable[[], None]] = No
       loop.remove_signal_handler(sig)
 
 
+def decode_changes(items: Sequence[str]) -> dict:
+  """['steps=4', 'ranking=random'] -> {'steps': 4, 'ranking': 'random'} for `Policy.with_decoding`."""
+  changes = {}
+  for item in items:
+    key, sep, raw = item.partition("=")
+    if not sep or not key.strip():
+      raise ValueError(f"--decode takes FIELD=VALUE (e.g. steps=4); got {item!r}")
+    try:
+      changes[key.strip()] = json.loads(raw)
+    except json.JSONDecodeError:
+      changes[key.strip()] = raw
+  return changes
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
   args = build_parser().parse_args(argv)
   logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -107,6 +126,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     t = time.perf_counter()
     policy = Policy.from_checkpoint(args.workdir, step=args.step)
     load_s = time.perf_counter() - t
+    changes = decode_changes(args.decode)
+    if changes:
+      fields = [f.name for f in dataclasses.fields(policy.decode_config)] + ["decoder"]
+      unknown = sorted(set(changes) - set(fields))
+      if unknown:
+        raise ValueError(f"--decode {unknown[0]}=...: not a decoder setting; known: {', '.join(fields)}")
+      policy = policy.with_decoding(**changes)  # DecodeConfig validates the values
     keys = KeyMap(image_keys=tuple(s.strip() for s in args.image_keys.split(",") if s.strip()),
                   state_key=args.state_key, prompt_key=args.prompt_key)
     server = PolicyServer(policy, host=args.host, port=args.port, image_shape=args.image_size, keys=keys,

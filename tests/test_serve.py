@@ -296,6 +296,14 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, workdir):
   with pytest.raises(SystemExit):
     serve.main([f"--workdir={workdir}", "--buckets=4,2"])
   assert "increasing positive ints" in capsys.readouterr().err
+  assert serve.main([f"--workdir={workdir}", "--decode=stepz=3"]) == 2
+  assert "--decode stepz=...: not a decoder setting; known: steps, schedule" in capsys.readouterr().err
+  assert serve.main([f"--workdir={workdir}", "--decode=steps=0"]) == 2
+  assert "steps must be" in capsys.readouterr().err
+  assert serve.main([f"--workdir={workdir}", "--decode=steps"]) == 2
+  assert "--decode takes FIELD=VALUE" in capsys.readouterr().err
+  assert serve.decode_changes(["steps=1", "ranking=random", "remask=false"]) == {
+      "steps": 1, "ranking": "random", "remask": False}
 
 
 # ------------------------------------------------------------------ SIGTERM
@@ -350,7 +358,7 @@ def test_cli_serves_and_sigterm_drains_in_flight_requests(workdir, policy):
   env.pop("XLA_FLAGS", None)
   # A 60 s batching wait holds the requests in the queue until SIGTERM flushes them.
   proc = subprocess.Popen([sys.executable, "-m", "ddvla_jax.serve", f"--workdir={workdir}", "--port=0",
-                           "--buckets=4", "--max_wait_ms=60000"], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                           "--buckets=4", "--max_wait_ms=60000", "--decode=steps=2"], cwd=REPO, env=env, stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True)
   try:
     lines = []
@@ -367,6 +375,7 @@ def test_cli_serves_and_sigterm_drains_in_flight_requests(workdir, policy):
     clients = [Client("127.0.0.1", port) for _ in range(4)]  # the 4th stays idle, so the batch waits
     meta = clients[0].get_server_metadata()
     assert meta["checkpoint_step"] == STEP and set(meta["compile_s"]) == {"4"}
+    assert meta["decode_config"]["steps"] == 2  # --decode reached the served policy
     replies = [None] * 3
     threads = [threading.Thread(target=lambda i=i: replies.__setitem__(i, clients[i].infer(obs[i]))) for i in range(3)]
     for t in threads:
@@ -375,9 +384,10 @@ def test_cli_serves_and_sigterm_drains_in_flight_requests(workdir, policy):
     proc.send_signal(signal.SIGTERM)
     for t in threads:
       t.join(60)
+    two_steps = policy.with_decoding(steps=2)
     for r, o in zip(replies, obs):
       assert r is not None and r["server_timing"]["batch_size"] == 3
-      np.testing.assert_array_equal(r["actions"], _reference(policy, o))
+      np.testing.assert_array_equal(r["actions"], _reference(two_steps, o))
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err[-3000:]
     assert "SIGTERM: draining 3 queued request(s)" in out and "stopped: 3 replies" in out
