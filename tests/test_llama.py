@@ -145,8 +145,8 @@ def test_rope_scaling_matches_transformers(rope):
 
 
 def test_llama3_inv_freq_bands():
-  base = L.rope_inv_freq(16, 500.0)
-  scaled = L.rope_inv_freq(16, 500.0, L.RopeScaling.from_hf(LLAMA3))
+  base = np.asarray(L.rope_inv_freq(16, 500.0))
+  scaled = np.asarray(L.rope_inv_freq(16, 500.0, L.RopeScaling.from_hf(LLAMA3)))
   wavelen = 2 * np.pi / base
   keep, scale = wavelen < 16, wavelen > 64
   blend = ~keep & ~scale
@@ -156,7 +156,7 @@ def test_llama3_inv_freq_bands():
   # Blend weight (64 / wavelen - 1) / 3 between base / 8 and base.
   w = (64 / wavelen[blend] - 1) / 3
   np.testing.assert_allclose(scaled[blend], (1 - w) * base[blend] / 8 + w * base[blend], rtol=1e-6)
-  np.testing.assert_allclose(L.rope_inv_freq(16, 500.0, L.RopeScaling.from_hf(LINEAR)), base / 4,
+  np.testing.assert_allclose(np.asarray(L.rope_inv_freq(16, 500.0, L.RopeScaling.from_hf(LINEAR))), base / 4,
                              rtol=1e-7)
 
 

@@ -134,19 +134,18 @@ class RopeScaling:
       raise ValueError(f"rope_scaling {kind!r} lacks 'factor'")
     return cls(rope_type=kind, **{known[k]: v for k, v in d.items()})
 
-  def scale_inv_freq(self, inv_freq: np.ndarray) -> np.ndarray:
-    """inv_freq: [Dh/2] -> scaled [Dh/2] (same dtype)."""
+  def scale_inv_freq(self, inv_freq: Array) -> Array:
+    """inv_freq: [Dh/2] float32 -> scaled [Dh/2] float32."""
     if self.rope_type == "linear":
-      return (inv_freq / self.factor).astype(inv_freq.dtype)
+      return inv_freq / self.factor
     wavelen = 2 * np.pi / inv_freq
     low_wavelen = self.original_max_position / self.low_freq_factor    # longer: fully scaled
     high_wavelen = self.original_max_position / self.high_freq_factor  # shorter: untouched
     smooth = ((self.original_max_position / wavelen - self.low_freq_factor) /
               (self.high_freq_factor - self.low_freq_factor))
     blended = (1 - smooth) * inv_freq / self.factor + smooth * inv_freq
-    out = np.where(wavelen > low_wavelen, inv_freq / self.factor,
-                   np.where(wavelen < high_wavelen, inv_freq, blended))
-    return out.astype(inv_freq.dtype)
+    return jnp.where(wavelen > low_wavelen, inv_freq / self.factor,
+                     jnp.where(wavelen < high_wavelen, inv_freq, blended))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -277,14 +276,13 @@ class RMSNorm(nn.Module):
     return xf.astype(c.dtype) * scale.astype(c.dtype)
 
 
-def rope_inv_freq(head_dim: int, theta: float, scaling: Optional[RopeScaling] = None) -> np.ndarray:
+def rope_inv_freq(head_dim: int, theta: float, scaling: Optional[RopeScaling] = None) -> Array:
   """[Dh/2] float32 inverse rotary frequencies theta^(-2i/Dh), optionally scaled.
 
-  A numpy constant built at trace time (all inputs are static config), in
-  float32 as HF builds its `inv_freq` buffer.
+  float32 throughout, as HF builds its `inv_freq` buffer; without scaling the
+  values are exactly those of the unscaled model before scaling existed.
   """
-  inv_freq = (1.0 / (np.float32(theta) ** (np.arange(0, head_dim, 2, dtype=np.float32) /
-                                           np.float32(head_dim)))).astype(np.float32)
+  inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
   return inv_freq if scaling is None else scaling.scale_inv_freq(inv_freq)
 
 
@@ -296,7 +294,7 @@ def apply_rope(x: Array, positions: Array, theta: float,
   scaling (`RopeScaling`). Returns x's dtype.
   """
   dh = x.shape[-1]
-  inv_freq = jnp.asarray(rope_inv_freq(dh, theta, scaling))  # [Dh/2]
+  inv_freq = rope_inv_freq(dh, theta, scaling)  # [Dh/2]
   angles = positions.astype(jnp.float32)[..., None] * inv_freq  # [B, S, Dh/2]
   cos = jnp.cos(angles)[:, :, None, :]
   sin = jnp.sin(angles)[:, :, None, :]
