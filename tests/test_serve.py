@@ -351,6 +351,29 @@ def test_sigterm_drains_in_flight_requests_then_returns(server, policy):
     Client("127.0.0.1", srv.port)
 
 
+def test_during_the_drain_queued_requests_are_answered_and_new_ones_refused(server, policy):
+  srv = PolicyServer(policy, port=0, buckets=(4,), executables=server.batcher.executables)
+  srv.start_in_thread()
+  a, b = Client("127.0.0.1", srv.port), Client("127.0.0.1", srv.port)
+  out = {}
+  srv.batcher.hold()
+  try:
+    t = threading.Thread(target=lambda: out.setdefault("a", a.infer(_obs(0, seed=4))))
+    t.start()
+    _wait_for(lambda: srv.batcher.pending() == 1, "1 queued request")
+    srv.request_stop()
+    _wait_for(lambda: srv.draining, "the drain to start")
+    with pytest.raises(RuntimeError, match="server is shutting down; no new requests"):
+      b.infer(_obs(1))
+    assert _get(f"http://127.0.0.1:{srv.port}/healthz") == (503, "draining\n")
+  finally:
+    srv.batcher.release()
+  t.join(60)
+  srv._thread.join(60)
+  np.testing.assert_array_equal(out["a"]["actions"], _reference(policy, _obs(0, seed=4)))
+  assert not srv._thread.is_alive() and srv.stats()["replies"] == 1
+
+
 # ----------------------------------------------------------------- process
 @pytest.mark.slow
 def test_cli_serves_and_sigterm_drains_in_flight_requests(workdir, policy):
