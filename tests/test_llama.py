@@ -131,9 +131,9 @@ def test_rope_scaling_matches_transformers(rope):
   torch, model, _, params = _hf_llama(cfg, rope, max_position_embeddings=1024)
   b, s = 2, 11
   ids = np.random.default_rng(8).integers(0, cfg.vocab_size, (b, s))
-  # Up to position 70, past original_max = 64. Not much further: a float32 angle near
-  # position p carries ~p * 6e-8 rad of rounding, and a 1-ulp difference between torch's
-  # and numpy's float32 pow in inv_freq grows with p too (at p ~ 300 both reach ~1e-5).
+  # Up to position 70, past original_max = 64. Not much further: torch's float32 pow leaves
+  # 3 of these 8 inverse frequencies 1 ulp off the correctly rounded ones XLA folds under
+  # jit, and that phase drift grows with the position (1.6e-5 in the logits near 300).
   pos = np.arange(s)[None].repeat(b, 0) + np.array([[5], [60]])
   with torch.no_grad():
     ref = model(torch.tensor(ids), position_ids=torch.tensor(pos)).logits.numpy()
