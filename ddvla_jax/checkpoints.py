@@ -18,13 +18,25 @@ Layout of a workdir:
 Orbax writes each step into a temporary directory and renames it when
 complete, and `latest_step()` lists finalized steps only, so a checkpoint
 interrupted by a crash or SIGKILL is never picked up on resume.
+
+meta/ is written the same way: built complete in a hidden sibling
+directory and renamed into place once (`write_meta_dir`), so a workdir has
+either no meta/ or a whole one, and nothing in it changes on resume
+(`identity_diff` compares instead). Files get the umask's normal mode
+(0644 under umask 022), not mkstemp's 0600, so a shared workdir is readable.
+docs/reliability.md lists what is guaranteed and how it is tested.
 """
 from __future__ import annotations
 
+import glob
+import hashlib
 import json
 import os
+import re
+import shutil
 import tempfile
-from typing import Any, Dict, Optional
+import time
+from typing import Any, Dict, List, Optional, Sequence
 
 import jax
 import numpy as np
@@ -39,12 +51,34 @@ class CheckpointError(RuntimeError):
   """A workdir or checkpoint that cannot be used, with the reason."""
 
 
+def _umask() -> int:
+  # os.umask can only be read by setting it; done once per call at startup, before
+  # any orbax writer thread of this process exists.
+  mask = os.umask(0o022)
+  os.umask(mask)
+  return mask
+
+
+def _normal_mode(path: str) -> None:
+  """chmod `path` to what open()/mkdir() would have given it (mkstemp/mkdtemp use 0600/0700)."""
+  os.chmod(path, (0o777 if os.path.isdir(path) else 0o666) & ~_umask())
+
+
 def _atomic_write(path: str, text: str) -> None:
+  """Writes `text` to `path` through a temp file and a rename: a kill leaves the old file or the new one."""
   os.makedirs(os.path.dirname(path), exist_ok=True)
   fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp_")
-  with os.fdopen(fd, "w") as f:
-    f.write(text)
-  os.replace(tmp, path)
+  try:
+    with os.fdopen(fd, "w") as f:
+      f.write(text)
+      f.flush()
+      os.fsync(f.fileno())
+    _normal_mode(tmp)
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+    raise
 
 
 def meta_path(workdir: str, name: str) -> str:
@@ -52,9 +86,39 @@ def meta_path(workdir: str, name: str) -> str:
 
 
 def write_meta(workdir: str, files: Dict[str, Any]) -> None:
-  """Writes JSON-able `files` ({"config.json": dict, ...}) into workdir/meta atomically."""
+  """Writes JSON-able `files` ({"config.json": dict, ...}) into workdir/meta, each file atomically."""
   for name, value in dict(files, **{"format.json": {"format": META_FORMAT}}).items():
     _atomic_write(meta_path(workdir, name), json.dumps(value, indent=2, sort_keys=True, default=_json_default))
+
+
+META_TMP_PREFIX = ".meta.tmp-"
+
+
+def write_meta_dir(workdir: str, files: Dict[str, Any], text_tokenizer=None) -> None:
+  """Creates workdir/meta once, whole: JSON `files` plus `text_tokenizer/`, built in a hidden
+  sibling directory and renamed into place, so a kill at any point leaves no meta/ (the next
+  start writes it) or a complete one. Refuses to replace an existing meta/."""
+  final = os.path.join(workdir, META_DIR)
+  if os.path.exists(final):
+    raise CheckpointError(f"{final} already exists; meta/ is written once and never replaced")
+  for stale in glob.glob(os.path.join(workdir, META_TMP_PREFIX + "*")):  # left by a killed first start
+    shutil.rmtree(stale, ignore_errors=True)
+  tmp = tempfile.mkdtemp(dir=workdir, prefix=META_TMP_PREFIX)
+  try:
+    _normal_mode(tmp)
+    for name, value in dict(files, **{"format.json": {"format": META_FORMAT}}).items():
+      with open(os.path.join(tmp, name), "w") as f:  # open(): the umask's normal mode
+        f.write(json.dumps(value, indent=2, sort_keys=True, default=_json_default))
+    if text_tokenizer is not None:
+      text_tokenizer.save(os.path.join(tmp, "text_tokenizer"))
+    for root, dirs, names in os.walk(tmp):
+      for n in names:
+        with open(os.path.join(root, n), "rb+") as f:
+          os.fsync(f.fileno())
+    os.rename(tmp, final)
+  except BaseException:
+    shutil.rmtree(tmp, ignore_errors=True)
+    raise
 
 
 def _json_default(x):
@@ -73,8 +137,89 @@ def read_meta(workdir: str, name: str) -> Any:
   try:
     with open(path) as f:
       return json.load(f)
-  except json.JSONDecodeError as e:
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
     raise CheckpointError(f"{path} is corrupt ({e})") from e
+  except OSError as e:
+    raise CheckpointError(f"{path} cannot be read ({e.strerror or e})") from e
+
+
+def load_text_tokenizer(workdir: str):
+  """meta/text_tokenizer/ -> a `ddvla_jax.text` tokenizer; any failure names the file."""
+  from ddvla_jax import text
+  directory = meta_path(workdir, "text_tokenizer")
+  if not os.path.isdir(directory):
+    raise CheckpointError(f"{directory} is missing: the workdir has no text tokenizer")
+  try:
+    return text.load_text_tokenizer(directory)
+  except Exception as e:  # json, tokenizers and transformers raise many types; none names the file
+    files = sorted(os.listdir(directory))
+    first = str(e).splitlines()[0] if str(e) else type(e).__name__
+    raise CheckpointError(f"{directory}/{files[0] if len(files) == 1 else ''} is corrupt or unreadable "
+                          f"({type(e).__name__}: {first[:200]})") from e
+
+
+def data_fingerprint(source) -> Dict[str, Any]:
+  """Content hash of a training set's low-dim data (per episode: instruction, state, actions) for
+  `meta/dataset.json`; pixels are left out (reading them all would cost a pass over the images),
+  and the path too, so a moved dataset still resumes."""
+  h = hashlib.sha256()
+  steps = 0
+  for i in range(len(source)):
+    d = source.lowdim(i)
+    h.update(str(d.get("language_instruction", "")).encode() + b"\0")
+    for key in ("state", "action"):
+      if key in d:
+        h.update(np.ascontiguousarray(np.asarray(d[key], np.float32)).tobytes())
+    steps += int(np.shape(d["action"])[0])
+  return {"fingerprint": h.hexdigest()[:16], "episodes": len(source), "steps": steps}
+
+
+def _json_roundtrip(x):
+  return json.loads(json.dumps(x, sort_keys=True, default=_json_default))
+
+
+def _leaf_diff(old, new, prefix="") -> List[str]:
+  """Dotted keys at which two JSON trees differ."""
+  if isinstance(old, dict) and isinstance(new, dict):
+    out = []
+    for k in sorted(set(old) | set(new), key=str):
+      out += _leaf_diff(old.get(k), new.get(k), f"{prefix}{k}.")
+    return out
+  return [] if old == new else [prefix.rstrip(".") or "(value)"]
+
+
+def identity_diff(workdir: str, current: Dict[str, Any]) -> List[str]:
+  """What differs between the run described by `current` and the workdir's meta/.
+
+  `current` maps meta file names (dataset.json, norm_stats.json, action_tokenizer.json,
+  model_config.json) to this run's values, plus "text_tokenizer": a callable(saved_tokenizer)
+  -> a difference string or None. Files a workdir written before they existed lacks are
+  skipped. Returns one phrase per difference (empty: same identity).
+  """
+  out = []
+  for name, value in current.items():
+    if name == "text_tokenizer":
+      why = value(load_text_tokenizer(workdir))
+      if why:
+        out.append(f"meta/text_tokenizer ({why})")
+      continue
+    if not os.path.exists(meta_path(workdir, name)):
+      continue
+    old, new = read_meta(workdir, name), _json_roundtrip(value)
+    if name == "dataset.json" and isinstance(old, dict):  # informational keys (the path) are not identity
+      old = {k: old.get(k) for k in new}
+    if old == new:
+      continue
+    keys = _leaf_diff(old, new)
+    if name == "model_config.json":  # the wording the compatibility check always used
+      top = sorted({k.split(".")[0] for k in keys})
+      out.append(f"incompatible model config (fields differ: {top})")
+    elif name == "dataset.json":
+      out.append(f"the dataset (meta/dataset.json fingerprint {old.get('fingerprint')} with {old.get('episodes')} "
+                 f"episodes; this data {new.get('fingerprint')} with {new.get('episodes')})")
+    else:
+      out.append(f"meta/{name} (at {', '.join(keys[:4])}{' ...' if len(keys) > 4 else ''})")
+  return out
 
 
 def check_compatible(workdir: str, model_config: dict, action_tokenizer: Optional[dict] = None) -> None:
@@ -132,9 +277,28 @@ class Checkpointer:
       items["opt_state"] = ocp.args.StandardRestore(abstract_opt_state)
     try:
       out = self.manager.restore(int(step), args=ocp.args.Composite(**items))
-    except Exception as e:  # orbax raises many types; name the step and dir
-      raise CheckpointError(f"could not restore step {step} from {self.directory}: {type(e).__name__}: {e}") from e
+    except Exception as e:  # orbax raises many types; name the step, the file and the alternatives
+      others = [s for s in self.all_steps() if s != step]
+      raise CheckpointError(f"checkpoint step {step} does not restore: {_restore_failure(self.step_dir(step), e)}; "
+                            f"other complete steps in {self.directory}: {others or 'none'}"
+                            + (" (choose one with --step=N)" if others else "")) from e
     return out["params"], out.get("opt_state") if abstract_opt_state is not None else None, out["extra"]
+
+  def step_dir(self, step: int) -> str:
+    return os.path.join(self.directory, str(int(step)))
+
+  def move_aside(self, steps: Sequence[int]) -> Optional[str]:
+    """Moves the given steps out of checkpoints/ into workdir/checkpoints_discarded/<time>/ (kept,
+    not deleted: they may be repairable) so a resume from an earlier step can save over them."""
+    steps = [int(s) for s in steps if int(s) in self.all_steps()]
+    if not steps:
+      return None
+    dest = os.path.join(os.path.dirname(self.directory), "checkpoints_discarded", time.strftime("%Y%m%d-%H%M%S"))
+    os.makedirs(dest, exist_ok=True)
+    for s in steps:
+      os.rename(self.step_dir(s), os.path.join(dest, str(s)))
+    self.manager.reload()
+    return dest
 
   def wait(self) -> None:
     self.manager.wait_until_finished()
@@ -142,6 +306,32 @@ class Checkpointer:
   def close(self) -> None:
     self.manager.wait_until_finished()
     self.manager.close()
+
+
+def _restore_failure(step_dir: str, e: BaseException) -> str:
+  """One line naming what in `step_dir` failed: orbax wraps tensorstore errors in a 60-line
+  storage spec, but the innermost cause names the array and file; JSON metadata errors name
+  nothing, so the step's JSON files are parsed to find the bad one."""
+  chain, c = [], e
+  while c is not None and len(chain) < 10:
+    chain.append(c)
+    c = c.__cause__ or c.__context__
+  lines = [str(x).strip().splitlines()[0] for x in chain if str(x).strip()]
+  naming = [l for l in lines if step_dir in l or re.search(r'"[^"]+/[^"]*"', l)]
+  reason = (naming or lines or [type(e).__name__])[-1]
+  if step_dir not in reason:
+    for path in sorted(glob.glob(os.path.join(step_dir, "**", "*"), recursive=True)):
+      base = os.path.basename(path)
+      if os.path.isfile(path) and (base in ("_METADATA", "_CHECKPOINT_METADATA", "metadata", "_sharding")):
+        try:
+          with open(path) as f:
+            json.load(f)
+        except (ValueError, UnicodeDecodeError) as je:
+          reason = f"{path}: {je}"
+          break
+    else:
+      reason = f"{step_dir}: {reason}"
+  return reason[:400] + (" ..." if len(reason) > 400 else "")
 
 
 def abstract_like(tree, shardings=None):

@@ -67,6 +67,18 @@ class EvalError(RuntimeError):
   pass
 
 
+def parse_task_ids(values, flag: str = "--tasks"):
+  """['0', '3'] -> [0, 3]; anything else names the flag (a bare int() error names nothing)."""
+  if values is None:
+    return None
+  items = [v.strip() for v in (values.split(",") if isinstance(values, str) else values) if str(v).strip()]
+  bad = [v for v in items if not v.lstrip("-").isdigit()]
+  if bad or not items:
+    raise EvalError(f"{flag}={','.join(map(str, items))}: task ids must be comma-separated integers "
+                    f"(e.g. {flag}=0,3); bad: {bad}")
+  return [int(v) for v in items]
+
+
 def decode_overrides() -> Dict[str, Any]:
   out = {}
   for key, flag in (("steps", _DEC_STEPS), ("ranking", _RANKING), ("tau0", _TAU0), ("temperature", _TEMPERATURE),
@@ -208,19 +220,20 @@ def main(argv):
     for s in suites:
       if s not in SUITES:
         raise EvalError(f"unknown suite {s!r}; known: {SUITES} or 'all'")
+    task_ids = parse_task_ids(_TASKS.value)
     overrides = decode_overrides()
     policy = Policy.from_checkpoint(_WORKDIR.value, step=_STEP.value)
     if overrides:
       policy = policy.with_decoding(**overrides)
     cfg = checkpoints.read_meta(_WORKDIR.value, "config.json")
     freq_path = checkpoints.meta_path(_WORKDIR.value, "token_frequency.json")
-    freq = np.asarray(json.load(open(freq_path))) if os.path.exists(freq_path) else None
+    freq = np.asarray(checkpoints.read_meta(_WORKDIR.value, "token_frequency.json")) if os.path.exists(freq_path) else None
     results = {}
     for s in suites:
       name = s + (f"_{_VARIANT.value}" if _VARIANT.value else "")
       out_dir = _OUT.value if (_OUT.value and len(suites) == 1) else os.path.join(
           _OUT.value or os.path.join(_WORKDIR.value, "eval"), f"{name}_step{policy.step}")
-      r = evaluate_suite(policy, s, variant=_VARIANT.value, task_ids=_TASKS.value,
+      r = evaluate_suite(policy, s, variant=_VARIANT.value, task_ids=task_ids,
                          episodes_per_task=_EPISODES.value, seed=_SEED.value, replan=_REPLAN.value,
                          max_steps=_MAX_STEPS.value, image_size=int(cfg["data"].get("render_size", 128)),
                          out_dir=out_dir, video=_VIDEO.value, videos_per_task=_VIDEOS_PER_TASK.value,

@@ -521,6 +521,17 @@ def _parse_decode(items: Sequence[str]) -> tuple:
   return tuple(out)
 
 
+def _parse_tasks(value: Optional[str]) -> Optional[List[int]]:
+  """'0,3' -> [0, 3]; a bad id names --tasks (a bare int() error names nothing)."""
+  if value is None:
+    return None
+  items = [t.strip() for t in value.split(",") if t.strip()]
+  bad = [t for t in items if not t.isdigit()]
+  if bad or not items:
+    raise ValueError(f"--tasks={value}: task ids must be comma-separated integers (e.g. --tasks=0,3); bad: {bad}")
+  return [int(t) for t in items]
+
+
 def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog="python -m ddvla_jax.eval_libero", description=__doc__.split("\n\n")[0],
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -580,7 +591,7 @@ def decode_overrides(args: argparse.Namespace) -> tuple:
 def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
   args = parse_args(argv)
   os.environ.setdefault("MUJOCO_GL", "egl")
-  tasks = None if args.tasks is None else [int(t) for t in args.tasks.split(",") if t.strip()]
+  tasks = _parse_tasks(args.tasks)
   if args.random_policy:
     factory: Callable = RandomPolicyFactory()
     step = None
@@ -589,12 +600,15 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
     if not os.path.isdir(args.workdir):
       raise checkpoints.CheckpointError(f"--workdir={args.workdir!r} is not a directory")
     step = args.step
+    ckpt = checkpoints.Checkpointer(args.workdir, read_only=True)
+    steps = ckpt.all_steps()
+    ckpt.close()
+    if not steps:
+      raise checkpoints.CheckpointError(f"no complete checkpoint in {ckpt.directory}")
+    if step is not None and step not in steps:  # before any worker is spawned to find out
+      raise checkpoints.CheckpointError(f"--step={step} is not among the complete checkpoints {sorted(steps)} "
+                                        f"in {ckpt.directory}")
     if step is None:  # pin the latest step now, so every worker loads the same one
-      ckpt = checkpoints.Checkpointer(args.workdir, read_only=True)
-      steps = ckpt.all_steps()
-      ckpt.close()
-      if not steps:
-        raise checkpoints.CheckpointError(f"no complete checkpoint in {ckpt.directory}")
       step = max(steps)
     factory = CheckpointPolicy(args.workdir, step, decode_overrides(args))
   tag = "random" if args.random_policy else f"step{step}"

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from typing import Any, Callable, Dict, Optional, Sequence
 
 import flax.linen as nn
@@ -99,6 +100,9 @@ class Policy:
     crop_scale: eval center-crop scale (< 1 when trained with random crops).
     prompt_template: OpenVLA-style template with `{instruction}`.
     step: checkpoint step (for result files).
+    on_bad_prompt: 'warn' (once per kind and policy) or 'error' (ValueError) for an empty
+      instruction, one whose words are all out of the vocabulary, or one cut at max_prompt_len;
+      `infer(..., return_info=True)` reports them per row either way.
   """
   params: Any
   config: vla_lib.VLAConfig
@@ -111,10 +115,14 @@ class Policy:
   crop_scale: float = 1.0
   prompt_template: Optional[str] = None
   step: Optional[int] = None
+  on_bad_prompt: str = "warn"
 
   def __post_init__(self):
     if self.decoder not in DECODERS:
       raise ValueError(f"decoder={self.decoder!r} is not one of {DECODERS}")
+    if self.on_bad_prompt not in ("warn", "error"):
+      raise ValueError(f"on_bad_prompt={self.on_bad_prompt!r} is not one of ('warn', 'error')")
+    self._warned = set()
     self.model = vla_lib.VLA(self.config)
     self.params = nn.unbox(self.params)
     c = self.config
@@ -189,6 +197,8 @@ class Policy:
     shape, dtype = tuple(np.shape(images)), getattr(images, "dtype", None) or np.asarray(images).dtype
     if len(shape) != 5 or shape[-1] != 3 or not 1 <= shape[1] <= c.num_views:
       raise ValueError(f"obs['images'] must be [B, V<= {c.num_views}, H, W, 3] uint8; got shape {shape}")
+    if 0 in shape:  # the resize would divide by the zero extent
+      raise ValueError(f"obs['images'] has a zero-size dimension: shape {shape} (B, H and W must be >= 1)")
     if dtype != np.uint8:
       raise ValueError(f"obs['images'] must be uint8; got dtype {dtype}")
     b = shape[0]
@@ -202,19 +212,58 @@ class Policy:
       if not np.all(np.isfinite(np.asarray(p))):
         raise ValueError("obs['proprio'] contains NaN or Inf")
 
-  def infer(self, obs: Dict[str, Any], rng: Optional[Array] = None, return_trace: bool = False):
+  def check_prompts(self, instructions: Sequence[str]) -> Dict[str, Any]:
+    """Per-row prompt report: {"prompt_tokens", "max_prompt_len", "empty", "all_oov", "truncated",
+    "warnings"}. Warns once per kind (or raises ValueError with on_bad_prompt='error'): the model
+    acts on such prompts without complaint, so nothing else would tell the caller."""
+    from ddvla_jax import text
+    tok, limit = self.text_tokenizer, int(self.config.max_prompt_len)
+    template = self.prompt_template or text.OPENVLA_PROMPT
+    unk = getattr(tok, "unk_id", None)  # byte-level BPE tokenizers have no out-of-vocabulary words
+    info = {"prompt_tokens": [], "max_prompt_len": limit, "empty": [], "all_oov": [], "truncated": [],
+            "warnings": []}
+    for i, instr in enumerate(instructions):
+      n = len(tok.encode(text.format_prompt(instr, template)))
+      words = tok.encode(instr) if instr.strip() else []
+      flags = {"empty": not instr.strip(),
+               "all_oov": unk is not None and bool(words) and all(w == unk for w in words),
+               "truncated": n > limit}
+      info["prompt_tokens"].append(n)
+      for kind, bad in flags.items():
+        info[kind].append(bad)
+        if not bad:
+          continue
+        msg = {"empty": f"obs['instruction'][{i}] is empty",
+               "all_oov": f"obs['instruction'][{i}]={instr!r:.60}: every word is outside the text tokenizer's "
+                          "vocabulary (the model sees only unknown-word ids)",
+               "truncated": f"obs['instruction'][{i}] has {n} prompt tokens > max_prompt_len={limit}; "
+                            f"cut to the first {limit}"}[kind]
+        info["warnings"].append(msg)
+        if self.on_bad_prompt == "error":
+          raise ValueError(msg)
+        if kind not in self._warned and kind != "truncated":  # text.encode_prompts warns for that one
+          self._warned.add(kind)
+          warnings.warn(msg + " (warned once per policy; see infer(..., return_info=True))", stacklevel=3)
+    return info
+
+  def infer(self, obs: Dict[str, Any], rng: Optional[Array] = None, return_trace: bool = False,
+            return_info: bool = False):
     """obs -> actions `[B, H, 7]` float32 numpy (un-normalized bin centers).
 
     `rng` defaults to a fixed key, so repeated calls are deterministic.
     With `return_trace=True` also returns (tokens [B, L], decoder trace).
+    With `return_info=True` the prompt report of `check_prompts` comes last.
     """
     self.validate(obs)
-    ids, valid = self.encode_instructions(obs["instruction"])
+    info = self.check_prompts(obs["instruction"])
+    ids, valid = self.encode_instructions(obs["instruction"])  # warns once per process on truncation
     rng = jax.random.key(0) if rng is None else rng
     proprio = obs.get("proprio") if self.config.proprio_dim else None
     actions, tokens, trace = self._infer(self.params, jnp.asarray(obs["images"]), proprio, ids, valid, rng)
     actions = np.asarray(actions, np.float32)
-    return (actions, np.asarray(tokens), trace) if return_trace else actions
+    out = (actions, np.asarray(tokens), trace) if return_trace else (actions,)
+    out += (info,) if return_info else ()
+    return out if len(out) > 1 else out[0]
 
   def policy_fn(self, instructions: Sequence[str]) -> Callable[[Dict[str, Array], Array], Array]:
     """A pure `(obs {"images", "proprio"}, rng) -> actions [B, H, 7]` for jitted rollouts.
@@ -243,12 +292,13 @@ class Policy:
       model_config = vla_lib.VLAConfig.from_dict(checkpoints.read_meta(workdir, "model_config.json"))
     except (TypeError, ValueError, KeyError) as e:
       raise checkpoints.CheckpointError(f"{workdir}/meta/model_config.json is not a valid VLAConfig: {e}") from e
-    tok = ActionTokenizer.from_dict(checkpoints.read_meta(workdir, "action_tokenizer.json"))
+    try:
+      tok = ActionTokenizer.from_dict(checkpoints.read_meta(workdir, "action_tokenizer.json"))
+    except (TypeError, ValueError, KeyError) as e:
+      raise checkpoints.CheckpointError(f"{checkpoints.meta_path(workdir, 'action_tokenizer.json')} is not a valid "
+                                        f"action tokenizer: {e}") from e
     stats = checkpoints.read_meta(workdir, "norm_stats.json")
-    text_dir = checkpoints.meta_path(workdir, "text_tokenizer")
-    if not os.path.isdir(text_dir):
-      raise checkpoints.CheckpointError(f"{text_dir} is missing: the workdir has no text tokenizer")
-    text_tok = text.load_text_tokenizer(text_dir)
+    text_tok = checkpoints.load_text_tokenizer(workdir)
     ckpt = checkpoints.Checkpointer(workdir, read_only=True)
     steps = ckpt.all_steps()
     if not steps:

@@ -9,6 +9,14 @@ config, model config, tokenizers and normalization stats, checkpoints/ the
 orbax steps; a rerun with the same workdir resumes from the latest complete
 checkpoint (params, optimizer state, step, data-iterator position), and
 `python -m ddvla_jax.eval --workdir=DIR` needs nothing else.
+
+A resume first checks that the workdir is this run's (dataset fingerprint,
+norm stats, tokenizers, model config) and writes nothing to meta/; a
+checkpoint that does not restore stops the run naming it and the other
+complete steps (`--step=N` picks one, `--fallback` takes the newest that
+restores); no step is saved unless its params are finite. Errors a user can
+fix exit 2 with one line, a run stopped by the NaN guard exits 3
+(docs/reliability.md).
 """
 from __future__ import annotations
 
@@ -16,6 +24,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import time
 from typing import Any, Dict, Optional
 
@@ -36,10 +45,18 @@ from ddvla_jax.tokenizer import ActionTokenizer
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file (configs/libero.py[:variant]).",
                                           lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, metadata and TensorBoard logs.")
+_STEP = flags.DEFINE_integer("step", None, "Resume from this complete checkpoint step instead of the latest "
+                             "(later steps are moved to WORKDIR/checkpoints_discarded/).")
+_FALLBACK = flags.DEFINE_bool("fallback", False, "If the latest checkpoint does not restore, resume from the newest "
+                              "one that does (the failing ones are moved to WORKDIR/checkpoints_discarded/).")
 
 
 class TrainingError(RuntimeError):
   """A run that cannot start or must stop, with the reason."""
+
+
+class Diverged(TrainingError):
+  """The NaN guard stopped the run (exit 3): nothing non-finite was saved."""
 
 
 # ---------------------------------------------------------------------- data
@@ -104,10 +121,9 @@ def resolve_data(cfg):
   return os.path.join(out, _mjx_dataset_name(cfg), "1.0.0")
 
 
-def _build_text_tokenizer(cfg, workdir: str, instructions):
-  saved = checkpoints.meta_path(workdir, "text_tokenizer")
-  if os.path.isdir(saved):          # resume: the saved tokenizer defines the prompt ids
-    return text.load_text_tokenizer(saved)
+def _build_text_tokenizer(cfg, instructions):
+  """The tokenizer a first start builds (on resume meta/text_tokenizer/ defines the ids and
+  this one is only compared with it)."""
   if cfg.model.text_tokenizer == "builtin":
     return text.BuiltinTextTokenizer.build_for_prompts(list(instructions), template=cfg.model.prompt_template)
   if not cfg.model.text_tokenizer:
@@ -162,6 +178,19 @@ def _token_frequency(data_path: str, action_tok: ActionTokenizer) -> np.ndarray:
   return figures.token_frequency(np.asarray(action_tok.encode(actions)), action_tok.num_bins)
 
 
+def _tokenizer_diff(fresh, template: str, instructions):
+  """callable(saved tokenizer) -> why it differs from `fresh` on this data, or None."""
+  def diff(saved):
+    if saved.vocab_size != fresh.vocab_size:
+      return f"vocabulary of {saved.vocab_size} ids; this run's has {fresh.vocab_size}"
+    for instr in instructions:
+      prompt = text.format_prompt(instr, template)
+      if saved.encode(prompt) != fresh.encode(prompt):
+        return f"encodes the training prompt {instr!r} differently"
+    return None
+  return diff
+
+
 def _device_batch(batch: Dict[str, np.ndarray], prompt_ids, prompt_valid, num_views: int) -> Dict[str, np.ndarray]:
   idx = batch["instruction_ids"]
   b = idx.shape[0]
@@ -186,6 +215,71 @@ def _check_config(cfg) -> None:
                         f"{jax.process_count()} processes")
 
 
+def _check_optimizer(cfg) -> None:
+  """Refuses optimizer settings that would make the first update non-finite: the step runs in
+  float32, where 1e39 is inf (and the warmup's 0 * inf is NaN), so check the float32 values."""
+  o = cfg.optim
+  for key in ("learning_rate", "end_lr_ratio", "weight_decay", "b1", "b2", "grad_clip"):
+    v = o.get(key)
+    if v is None:
+      continue
+    with np.errstate(over="ignore", invalid="ignore"):
+      ok = bool(np.isfinite(np.float32(v))) and bool(np.isfinite(np.float32(v) * np.float32(o.learning_rate)))
+    if not ok:
+      raise TrainingError(f"optim.{key}={v!r} is not finite in float32 (the training precision); "
+                          "give a finite value")
+  if o.learning_rate < 0 or o.get("weight_decay", 0.0) < 0 or o.get("end_lr_ratio", 0.0) < 0:
+    raise TrainingError(f"optim.learning_rate, weight_decay and end_lr_ratio must be >= 0; got "
+                        f"{o.learning_rate}, {o.get('weight_decay')}, {o.get('end_lr_ratio')}")
+  for key in ("b1", "b2"):
+    if not 0.0 <= o[key] < 1.0:
+      raise TrainingError(f"optim.{key}={o[key]} must be in [0, 1)")
+  if o.grad_clip <= 0:
+    raise TrainingError(f"optim.grad_clip={o.grad_clip} must be > 0")
+  if o.warmup_steps < 0 or o.total_steps < 1:
+    raise TrainingError(f"optim.warmup_steps={o.warmup_steps} must be >= 0 and optim.total_steps="
+                        f"{o.total_steps} >= 1")
+
+
+def _prepare_workdir(workdir: str) -> None:
+  """Fails with one line on a workdir that cannot hold a run, before any data is read."""
+  if os.path.exists(workdir) and not os.path.isdir(workdir):
+    raise TrainingError(f"--workdir={workdir} is a file, not a directory")
+  try:
+    os.makedirs(workdir, exist_ok=True)
+    # A probe write: os.access() says yes to root on a read-only mount or an immutable dir.
+    with tempfile.NamedTemporaryFile(dir=workdir, prefix=".write_probe_"):
+      pass
+  except OSError as e:
+    raise TrainingError(f"--workdir={workdir} is not writable ({e.strerror or e})") from e
+
+
+def _trim_metrics(workdir: str, last_step: int) -> None:
+  """Drops metrics.jsonl lines past the resumed step (logged by the killed run after its last
+  checkpoint; the resumed run logs them again) and a torn last line, so a resumed run's history
+  has every logged step once. Rewritten atomically, and only when something is dropped."""
+  path = os.path.join(workdir, "metrics.jsonl")
+  if not os.path.exists(path):
+    return
+  with open(path) as f:
+    lines = f.readlines()
+  keep = []
+  for line in lines:
+    try:
+      m = json.loads(line)
+    except ValueError:
+      continue  # a line cut by a kill; always past the last checkpoint (a step logs before it saves)
+    if isinstance(m, dict) and int(m.get("step", 0)) <= last_step:
+      keep.append(line if line.endswith("\n") else line + "\n")
+  if keep != lines:
+    checkpoints._atomic_write(path, "".join(keep))
+
+
+def _params_finite(params) -> bool:
+  return bool(jax.jit(lambda p: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x))
+                                                   for x in jax.tree_util.tree_leaves(p)])))(params))
+
+
 def _warn_if_too_big_for_cpu(cfg) -> None:
   if jax.default_backend() == "cpu" and cfg.model.preset in ("small", "openvla_7b") and jax.process_index() == 0:
     print(f"note: no accelerator found (jax backend 'cpu'); the {cfg.model.preset!r} config needs a GPU or TPU "
@@ -193,15 +287,19 @@ def _warn_if_too_big_for_cpu(cfg) -> None:
           f"about an hour on 2 cores; see README) or :tiny (a smoke run).", file=sys.stderr, flush=True)
 
 
-def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int] = None) -> Dict[str, float]:
+def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int] = None,
+          step: Optional[int] = None, fallback: bool = False) -> Dict[str, float]:
   """Trains (or resumes) and returns the last logged metrics.
 
   `max_steps` stops early after that global step (tests use it to emulate
-  an interrupted run); the schedule still follows `train.steps`.
+  an interrupted run); the schedule still follows `train.steps`. `step`
+  resumes from that checkpoint instead of the latest; `fallback` resumes
+  from the newest one that restores (see the module docstring).
   """
   _check_config(cfg)
+  _check_optimizer(cfg)
   workdir = os.path.abspath(workdir)
-  os.makedirs(workdir, exist_ok=True)
+  _prepare_workdir(workdir)
   _warn_if_too_big_for_cpu(cfg)
   mesh = sharding.make_mesh(cfg.mesh.data, cfg.mesh.fsdp, cfg.mesh.tensor)
   n_batch_shards = mesh.shape["data"] * mesh.shape["fsdp"]
@@ -223,17 +321,42 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   stats = iterator.stats
   action_tok = ActionTokenizer.from_stats(stats["action"]["q01"], stats["action"]["q99"],
                                           binary_dims=stats["action"].get("gripper_dims", (6,)))
-  text_tok = _build_text_tokenizer(cfg, workdir, iterator.instructions)
+  fresh_tok = _build_text_tokenizer(cfg, iterator.instructions)
+  resuming = os.path.isdir(os.path.join(workdir, checkpoints.META_DIR))
+  # On resume the saved tokenizer defines the prompt ids (and is compared with the fresh one below).
+  text_tok = checkpoints.load_text_tokenizer(workdir) if resuming else fresh_tok
   model_config = build_model_config(cfg, text_tok, iterator.instructions)
   text.check_vocab(text_tok, model_config)
-  checkpoints.check_compatible(workdir, model_config.to_dict(), action_tok.to_dict())
+  dataset = dict(checkpoints.data_fingerprint(pipeline.as_source(data_path)),
+                 path=data_path if isinstance(data_path, str) else "(in memory)")
+  if resuming:
+    # The workdir's identity is checked before anything is written: a run on other data
+    # must not redescribe the existing checkpoints (or train on with other statistics).
+    diffs = checkpoints.identity_diff(workdir, {
+        "dataset.json": {k: v for k, v in dataset.items() if k != "path"},
+        "norm_stats.json": stats, "action_tokenizer.json": action_tok.to_dict(),
+        "text_tokenizer": _tokenizer_diff(fresh_tok, cfg.model.prompt_template, iterator.instructions),
+        "model_config.json": model_config.to_dict()})
+    if diffs:
+      raise checkpoints.CheckpointError(
+          f"workdir {workdir!r} belongs to another run: {'; '.join(diffs)} differ from this run's; nothing was "
+          "changed. Resume it with its original data and config, or start a new run with another --workdir")
+    if jax.process_index() == 0:
+      changed = checkpoints._leaf_diff(checkpoints.read_meta(workdir, "config.json"),
+                                       checkpoints._json_roundtrip(_config_dict(cfg)))
+      if changed:
+        print(f"note: resuming with config changes at {', '.join(changed[:8])}; meta/config.json keeps the "
+              "first start's values (eval reads its decode/data settings)", file=sys.stderr, flush=True)
   prompt_ids, prompt_valid = text.encode_prompts(text_tok, iterator.instructions, model_config.max_prompt_len,
                                                  template=cfg.model.prompt_template, on_overflow="error")
-  if jax.process_index() == 0:
-    text_tok.save(checkpoints.meta_path(workdir, "text_tokenizer"))
-    checkpoints.write_meta(workdir, {"config.json": _config_dict(cfg), "model_config.json": model_config.to_dict(),
-                                     "action_tokenizer.json": action_tok.to_dict(), "norm_stats.json": stats,
-                                     "token_frequency.json": _token_frequency(data_path, action_tok).tolist()})
+  if jax.process_index() == 0 and not resuming:
+    # Once, whole (temp dir + rename): a kill here leaves no meta/ and the next start writes it.
+    checkpoints.write_meta_dir(
+        workdir, {"config.json": _config_dict(cfg), "model_config.json": model_config.to_dict(),
+                  "action_tokenizer.json": action_tok.to_dict(), "norm_stats.json": stats,
+                  "dataset.json": dataset,
+                  "token_frequency.json": _token_frequency(data_path, action_tok).tolist()},
+        text_tokenizer=text_tok)
 
   # Params, optimizer and their shardings.
   model = vla_lib.VLA(model_config)
@@ -258,14 +381,16 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   state_sh = ts.TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx)
 
   ckpt = checkpoints.Checkpointer(workdir, max_to_keep=cfg.train.keep, async_save=cfg.train.async_checkpoints)
-  start = ckpt.latest_step()
+  start = _restore(ckpt, step, fallback, checkpoints.abstract_like(params, param_sh),
+                   checkpoints.abstract_like(opt_state, opt_sh))
   if start is not None:
-    params, opt_state, extra = ckpt.restore(start, checkpoints.abstract_like(params, param_sh),
-                                            checkpoints.abstract_like(opt_state, opt_sh))
+    s, params, opt_state, extra = start
     iterator.set_state(extra["data"])  # hosts move in lockstep: one position serves all
     state = state.replace(step=jnp.asarray(extra["step"], jnp.int32), params=params, opt_state=opt_state)
-    logging.info("resumed from step %d", start)
+    logging.info("resumed from step %d", s)
   step0 = int(state.step)
+  if jax.process_index() == 0:
+    _trim_metrics(workdir, step0)
 
   schedule = ts.lr_schedule(opt_cfg)
   step_fn = ts.make_train_step(ts.vla_apply_fn(model), action_tok, objective, schedule,
@@ -305,8 +430,8 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
       should_save = done % cfg.train.save_every == 0 or done == total
       if should_log or should_save:
         if not bool(all_finite):
-          raise TrainingError(f"non-finite loss or gradient before step {done}; stopping. The last good "
-                              f"checkpoint (step {ckpt.latest_step()}) in {ckpt.directory} is untouched.")
+          raise Diverged(f"non-finite loss or gradient before step {done}; stopping. The last good "
+                         f"checkpoint (step {ckpt.latest_step()}) in {ckpt.directory} is untouched.")
       if should_log:
         m = {k: float(v) for k, v in jax.device_get(metrics).items()}
         now = time.perf_counter()
@@ -324,6 +449,11 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
         bar.set_postfix(loss=f"{m['loss']:.3f}", acc=f"{m['masked_token_accuracy']:.3f}", lr=f"{m['lr']:.2e}",
                         sps=f"{m['samples_per_s']:.1f}")
       if should_save:
+        # loss and grad norm come from the params before this update; the update itself is
+        # checked here, so a non-finite step is never written (nor lets `keep` drop a good one).
+        if not _params_finite(state.params):
+          raise Diverged(f"the update of step {done} made the params non-finite; not saved. The last good "
+                         f"checkpoint (step {ckpt.latest_step()}) in {ckpt.directory} is untouched.")
         save(done)
       bar.update(1)
   finally:
@@ -335,22 +465,75 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   return last
 
 
+def _restore(ckpt, step: Optional[int], fallback: bool, abstract_params, abstract_opt):
+  """(step, params, opt_state, extra) of the checkpoint to resume from, or None for a fresh run.
+
+  The latest complete step, or `step`; with `fallback` the newest one that restores. Steps after
+  the one chosen are moved aside (not deleted), so the resumed run can save over their numbers.
+  """
+  steps = sorted(ckpt.all_steps())
+  if step is not None and step not in steps:
+    raise TrainingError(f"--step={step} is not among the complete checkpoints {steps} in {ckpt.directory}")
+  candidates = [step] if step is not None else (steps[::-1] if fallback else steps[-1:])
+  for s in candidates:
+    try:
+      params, opt_state, extra = ckpt.restore(s, abstract_params, abstract_opt)
+      if not _params_finite(params):  # written before the guard existed
+        raise checkpoints.CheckpointError(f"checkpoint step {s} in {ckpt.directory} holds non-finite params")
+    except checkpoints.CheckpointError as e:
+      if not fallback:
+        raise TrainingError(f"{e}; or pass --fallback to resume from the newest step that restores (later "
+                            "steps are moved to checkpoints_discarded/)") from e
+      print(f"warning: {e}; trying an older step", file=sys.stderr, flush=True)
+      continue
+    later = [t for t in steps if t > s]
+    if later:
+      dest = ckpt.move_aside(later)
+      print(f"note: resuming from step {s}; later steps {later} moved to {dest}", file=sys.stderr, flush=True)
+    return s, params, opt_state, extra
+  if candidates:
+    raise TrainingError(f"no checkpoint in {ckpt.directory} restores (tried {candidates}); start a new run with "
+                        "another --workdir")
+  return None
+
+
+def _parse_flags(argv):
+  """absl's parser, with one line instead of a traceback for a bad flag or --config.x override."""
+  try:
+    return flags.FLAGS(argv)
+  except Exception as e:  # absl raises flags.Error, ml_collections KeyError/AttributeError/TypeError
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    bad = [a for a in argv[1:] if a.startswith("--config.") and a[9:].split("=")[0].split(".")[-1] in msg]
+    if bad and isinstance(e, (KeyError, AttributeError)):
+      msg = f"{bad[0]}: the config has no key {bad[0][9:].split('=')[0]!r} (see configs/libero.py)"
+    elif bad:
+      msg = f"{bad[0]}: {msg}"
+    print(f"error: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
 def main(argv):
+  def usage_error(msg):
+    print(f"error: {msg}", file=sys.stderr)
+    sys.exit(2)
   if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    usage_error(f"unexpected arguments {argv[1:]}")
   if _CONFIG.value is None:
-    raise app.UsageError("--config=configs/libero.py[:variant] is required")
+    usage_error("--config=configs/libero.py[:variant] is required")
   if not _WORKDIR.value:
-    raise app.UsageError("--workdir=DIR is required")
+    usage_error("--workdir=DIR is required")
   sharding.maybe_initialize_distributed()
   # orbax logs every file operation at INFO through absl; keep the console for the progress bar.
   logging.set_verbosity(logging.WARNING)
   try:
-    train(_CONFIG.value, _WORKDIR.value)
+    train(_CONFIG.value, _WORKDIR.value, step=_STEP.value, fallback=_FALLBACK.value)
+  except Diverged as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(3)
   except (TrainingError, checkpoints.CheckpointError, ValueError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=_parse_flags)
