@@ -366,8 +366,12 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   param_sh = sharding.param_shardings(boxed, mesh)
   params = jax.jit(lambda r: nn.unbox(init_fn(r)), out_shardings=param_sh)(rng)
   if cfg.model.init_from:
-    from ddvla_jax.weights import openvla
-    loaded, report = openvla.load_openvla(cfg.model.init_from, model_config, jax.device_get(params))
+    if cfg.model.init_from.endswith(".gguf"):  # a llama.cpp LLM (e.g. SmolLM2 for the smol preset)
+      from ddvla_jax.weights import gguf
+      loaded, report = gguf.load_vla_from_gguf(cfg.model.init_from, model_config, jax.device_get(params))
+    else:
+      from ddvla_jax.weights import openvla
+      loaded, report = openvla.load_openvla(cfg.model.init_from, model_config, jax.device_get(params))
     logging.info("initialized from %s; not in the checkpoint (kept random): %s", cfg.model.init_from, report)
     params = jax.device_put(loaded, param_sh)
   trainable = None
