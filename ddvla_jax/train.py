@@ -169,11 +169,9 @@ def build_model_config(cfg, text_tokenizer, instructions) -> vla_lib.VLAConfig:
                       bos_id=base.bos_id if text_tokenizer.bos_id is None else int(text_tokenizer.bos_id))
 
 
-def _token_frequency(data_path: str, action_tok: ActionTokenizer) -> np.ndarray:
+def _token_frequency(src, action_tok: ActionTokenizer) -> np.ndarray:
   """[D, K] training-set token frequencies, for the decoding-order figure at eval."""
   from ddvla_jax import figures
-  from ddvla_jax.data import pipeline
-  src = pipeline.as_source(data_path)
   actions = np.concatenate([np.asarray(src.lowdim(i)["action"]) for i in range(len(src))])
   return figures.token_frequency(np.asarray(action_tok.encode(actions)), action_tok.num_bins)
 
@@ -327,7 +325,9 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   text_tok = checkpoints.load_text_tokenizer(workdir) if resuming else fresh_tok
   model_config = build_model_config(cfg, text_tok, iterator.instructions)
   text.check_vocab(text_tok, model_config)
-  dataset = dict(checkpoints.data_fingerprint(pipeline.as_source(data_path)),
+  # The iterator's own episode source: its low-dim data is already parsed (a new one re-reads every record).
+  source = getattr(getattr(iterator, "dataset", None), "source", None) or pipeline.as_source(data_path)
+  dataset = dict(checkpoints.data_fingerprint(source),
                  path=data_path if isinstance(data_path, str) else "(in memory)")
   if resuming:
     # The workdir's identity is checked before anything is written: a run on other data
@@ -355,7 +355,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
         workdir, {"config.json": _config_dict(cfg), "model_config.json": model_config.to_dict(),
                   "action_tokenizer.json": action_tok.to_dict(), "norm_stats.json": stats,
                   "dataset.json": dataset,
-                  "token_frequency.json": _token_frequency(data_path, action_tok).tolist()},
+                  "token_frequency.json": _token_frequency(source, action_tok).tolist()},
         text_tokenizer=text_tok)
 
   # Params, optimizer and their shardings.
@@ -492,8 +492,13 @@ def _restore(ckpt, step: Optional[int], fallback: bool, abstract_params, abstrac
       continue
     later = [t for t in steps if t > s]
     if later:
-      dest = ckpt.move_aside(later)
-      print(f"note: resuming from step {s}; later steps {later} moved to {dest}", file=sys.stderr, flush=True)
+      if jax.process_index() == 0:  # one process renames; the others wait and re-list
+        dest = ckpt.move_aside(later)
+        print(f"note: resuming from step {s}; later steps {later} moved to {dest}", file=sys.stderr, flush=True)
+      if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        multihost_utils.sync_global_devices("move_aside")
+        ckpt.manager.reload()
     return s, params, opt_state, extra
   if candidates:
     raise TrainingError(f"no checkpoint in {ckpt.directory} restores (tried {candidates}); start a new run with "

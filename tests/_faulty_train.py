@@ -13,13 +13,17 @@ import os
 import signal
 import sys
 
-import ddvla_jax  # noqa: F401
-import jax
-import jax.numpy as jnp
-from absl import app
+# The checkout this file is in, not whatever `pip install -e` points at (a script's sys.path[0]
+# is its own directory, so `import ddvla_jax` would otherwise find the installed copy).
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from ddvla_jax import text
-from ddvla_jax import train as train_lib
+import ddvla_jax  # noqa: E402,F401
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from absl import app  # noqa: E402
+
+from ddvla_jax import text  # noqa: E402
+from ddvla_jax import train as train_lib  # noqa: E402
 
 fault, at = sys.argv[1], int(sys.argv[2])
 real_make_train_step = train_lib.ts.make_train_step

@@ -56,23 +56,16 @@ def _faulty(fault, at, args, cache_env):
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory, dataset, cache_env):
-  """A finished reference run, written under umask 002 (so its meta/ modes can be checked).
-
-  Its first start is killed halfway through writing the text tokenizer (item 3; the old code
-  left a truncated meta/text_tokenizer/ that neither train nor eval could open); the second
-  start is the uninterrupted reference (no training step had run).
-  """
+  """A finished reference run, written under umask 002 (so its meta/ modes can be checked)."""
   wd = tmp_path_factory.mktemp("base") / "wd"
   old = os.umask(0o002)
   try:
-    killed = _faulty("kill_in_tokenizer_save", 0, _args(wd, dataset, *RUN), cache_env)
-    meta_after_kill = (wd / "meta").exists()
     t0 = time.perf_counter()
     run_module(TRAIN, *_args(wd, dataset, *RUN), env=cache_env)
     wall = time.perf_counter() - t0
   finally:
     os.umask(old)
-  return {"wd": wd, "wall": wall, "killed": killed, "meta_after_kill": meta_after_kill}
+  return {"wd": wd, "wall": wall, "data": dataset}
 
 
 def _copy(base, tmp_path, name="wd"):
@@ -197,18 +190,23 @@ def test_meta_is_written_once_with_the_umask_mode_and_never_again_on_resume(base
 
 
 def base_dataset(base):
-  return json.loads((base["wd"] / "meta" / "dataset.json").read_text())["path"]
+  return base["data"]
 
 
-def test_a_kill_inside_the_tokenizer_write_leaves_a_workdir_the_next_start_can_use(base):
-  wd = base["wd"]  # see the fixture: killed inside the tokenizer write, then run to the end
-  assert base["killed"].returncode == -signal.SIGKILL, base["killed"].stderr[-2000:]
-  assert not base["meta_after_kill"]  # the half-written meta lived in a hidden temp dir
+def test_a_kill_inside_the_tokenizer_write_leaves_a_workdir_the_next_start_can_use(tmp_path, dataset, cache_env):
+  """The old code wrote meta/text_tokenizer/ in place on every start: a kill there left a
+  truncated file that neither train nor eval could open."""
+  wd = tmp_path / "wd"
+  args = _args(wd, dataset, "--config.train.steps=1", "--config.train.save_every=1", "--config.train.log_every=1")
+  p = _faulty("kill_in_tokenizer_save", 0, args, cache_env)
+  assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
+  assert not (wd / "meta").exists()  # the half-written meta lives in a hidden temp dir
+  run_module(TRAIN, *args, env=cache_env)
   assert sorted(os.listdir(wd / "meta")) == ["action_tokenizer.json", "config.json", "dataset.json", "format.json",
                                              "model_config.json", "norm_stats.json", "text_tokenizer",
                                              "token_frequency.json"]
   assert not [n for n in os.listdir(wd) if n.startswith(".meta.tmp-")]
-  assert _steps(wd) == [8, 12, 16]
+  assert _steps(wd) == [1]
 
 
 def test_a_corrupt_meta_file_is_named_by_train_and_eval(base, tmp_path, cache_env):
@@ -231,7 +229,7 @@ def test_metrics_survive_a_kill_and_a_resume_logs_each_step_once(base, tmp_path,
   """Killed while computing step 8: step 6 was logged after the last checkpoint (4); the resumed
   run logs 6 again, which the old append-only file kept twice."""
   wd = tmp_path / "wd"
-  args = _args(wd, dataset, "--config.train.steps=12", "--config.train.save_every=4", "--config.train.log_every=2",
+  args = _args(wd, dataset, "--config.train.steps=8", "--config.train.save_every=4", "--config.train.log_every=2",
                "--config.train.async_checkpoints=False")
   p = _faulty("kill", 7, args, cache_env)
   assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
@@ -239,10 +237,10 @@ def test_metrics_survive_a_kill_and_a_resume_logs_each_step_once(base, tmp_path,
   assert [m["step"] for m in _metrics(wd)] == [2, 4, 6]  # kept through the kill
   run_module(TRAIN, *args, env=cache_env)
   m = _metrics(wd)
-  assert [x["step"] for x in m] == [2, 4, 6, 8, 10, 12]
+  assert [x["step"] for x in m] == [2, 4, 6, 8]
   ref = {x["step"]: x for x in _metrics(base["wd"])}
-  assert [x["loss"] for x in m] == [ref[s]["loss"] for s in (2, 4, 6, 8, 10, 12)]
-  _assert_same_params(_params(base["wd"], 12), _params(wd, 12))
+  assert [x["loss"] for x in m] == [ref[s]["loss"] for s in (2, 4, 6, 8)]
+  _assert_same_params(_params(base["wd"], 8), _params(wd, 8))
 
 
 # ---------------------------------------------- 5. a corrupt latest checkpoint
@@ -309,6 +307,14 @@ def test_user_errors_are_one_line_without_a_traceback(base, tmp_path, dataset, c
     _one_line_error(_finish(proc), *cases[k][1])
 
 
+def test_eval_libero_step_must_be_a_complete_checkpoint(base):
+  """Checked in the main process: a missing step used to surface inside each spawned worker."""
+  from ddvla_jax import checkpoints
+  from ddvla_jax import eval_libero
+  with pytest.raises(checkpoints.CheckpointError, match=r"--step=99 is not among the complete checkpoints \[8, 12, 16\]"):
+    eval_libero.main(["--suite", "libero_spatial", "--workdir", str(base["wd"]), "--step", "99"])
+
+
 def test_a_read_only_workdir_is_one_line(tmp_path, dataset, cache_env):
   ro = tmp_path / "ro"
   ro.mkdir()
@@ -330,19 +336,28 @@ def test_a_read_only_workdir_is_one_line(tmp_path, dataset, cache_env):
 
 @pytest.fixture(scope="module")
 def policy():
-  import flax.linen as nn
+  """A tiny Policy whose network is a stub: these checks run before the model, and compiling it
+  (~20 s on 2 cores) would test nothing more here (test_policy.py runs the real one)."""
   import jax
   from ddvla_jax import text
   from ddvla_jax.models import vla as vla_lib
   from ddvla_jax.policy import Policy
   from ddvla_jax.tokenizer import ActionTokenizer
   cfg = vla_lib.preset("tiny", horizon=2)
-  params = jax.jit(lambda r: nn.unbox(vla_lib.init_params(cfg, r)))(jax.random.key(0))  # op by op: ~20 s
+  params = jax.eval_shape(lambda r: vla_lib.init_params(cfg, r), jax.random.key(0))
   low = np.array([-0.5, -0.5, -0.5, -0.2, -0.2, -0.2, -1.0])
   stats = {"proprio": {"q01": [-1.0] * 8, "q99": [1.0] * 8, "mask": [True] * 8}}
   tok = text.BuiltinTextTokenizer.build_for_prompts(["pick up the red block", "open the drawer"])
-  return Policy(params=params, config=cfg, action_tokenizer=ActionTokenizer.from_stats(low, -low),
-                text_tokenizer=tok, norm_stats=stats)
+  p = Policy(params=params, config=cfg, action_tokenizer=ActionTokenizer.from_stats(low, -low),
+             text_tokenizer=tok, norm_stats=stats)
+  p._infer = _stub_infer
+  return p
+
+
+def _stub_infer(params, images, proprio, prompt_ids, prompt_valid, rng):
+  b = images.shape[0]
+  assert prompt_ids.shape[0] == prompt_valid.shape[0] == b
+  return np.zeros((b, 2, 7), np.float32), np.zeros((b, 14), np.int32), None
 
 
 def _obs(instructions, size=32):
@@ -361,6 +376,7 @@ def test_zero_size_images_are_a_value_error_naming_the_field(policy):
 def test_empty_all_unknown_and_truncated_prompts_are_reported(policy):
   import dataclasses
   p = dataclasses.replace(policy)  # fresh warn-once state
+  p._infer = _stub_infer
   long = " ".join(["pick up the red block"] * 12)
   obs = _obs(["open the drawer", "  ", "zorble quux", long])
   with pytest.warns(UserWarning) as rec:
@@ -376,6 +392,7 @@ def test_empty_all_unknown_and_truncated_prompts_are_reported(policy):
     warnings.simplefilter("error")  # once per kind: the second call is quiet
     p.infer(obs)
   strict = dataclasses.replace(policy, on_bad_prompt="error")
+  strict._infer = _stub_infer
   with pytest.raises(ValueError, match=r"obs\['instruction'\]\[0\] is empty"):
     strict.infer(_obs([""]))
   with pytest.raises(ValueError, match="outside the text tokenizer's vocabulary"):

@@ -78,6 +78,8 @@ def test_input_validation_names_the_field(policy):
     policy.infer(dict(obs, proprio=obs["proprio"][:, :5]))
   with pytest.raises(ValueError, match=r"obs\['instruction'\] must be a list of 2 strings"):
     policy.infer(dict(obs, instruction="one string"))
+  with pytest.raises(ValueError, match=r"obs\['proprio'\] contains NaN"):
+    policy.infer(dict(obs, proprio=np.full_like(obs["proprio"], np.nan)))
   with pytest.raises(ValueError, match="obs lacks 'proprio'"):
     policy.infer({k: v for k, v in obs.items() if k != "proprio"})
   with pytest.raises(ValueError, match="decoder='beam'"):
