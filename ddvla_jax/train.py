@@ -44,9 +44,20 @@ from ddvla_jax.tokenizer import ActionTokenizer
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file (configs/libero.py[:variant]).",
                                           lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, metadata and TensorBoard logs.")
-_STEP = flags.DEFINE_integer("step", None, "Resume from this complete checkpoint step instead of the latest "
-                             "(later steps are moved to WORKDIR/checkpoints_discarded/).")
+
+
+def _shared_flag(define, name, *args, **kwargs):
+  """`define(name, ...)`, or the flag of that name another CLI module already defined (eval has
+  --workdir and --step of the same types): importing both in one process (the test suite) must
+  not raise DuplicateFlagError."""
+  if name in flags.FLAGS:
+    return flags.FlagHolder(flags.FLAGS, flags.FLAGS[name])
+  return define(name, *args, **kwargs)
+
+
+_WORKDIR = _shared_flag(flags.DEFINE_string, "workdir", None, "Directory for checkpoints, metadata and TensorBoard logs.")
+_STEP = _shared_flag(flags.DEFINE_integer, "step", None, "Resume from this complete checkpoint step instead of the "
+                     "latest (later steps are moved to WORKDIR/checkpoints_discarded/).")
 _FALLBACK = flags.DEFINE_bool("fallback", False, "If the latest checkpoint does not restore, resume from the newest "
                               "one that does (the failing ones are moved to WORKDIR/checkpoints_discarded/).")
 
