@@ -34,6 +34,7 @@ import json
 import os
 import re
 import shutil
+import sys
 import tempfile
 import time
 from typing import Any, Dict, List, Optional, Sequence
@@ -275,6 +276,7 @@ class Checkpointer:
     items = {"params": ocp.args.StandardRestore(abstract_params), "extra": ocp.args.JsonRestore()}
     if abstract_opt_state is not None:
       items["opt_state"] = ocp.args.StandardRestore(abstract_opt_state)
+    _quiet_abandoned_reads()  # before: the sibling reads may be collected while orbax unwinds
     try:
       out = self.manager.restore(int(step), args=ocp.args.Composite(**items))
     except Exception as e:  # orbax raises many types; name the step, the file and the alternatives
@@ -306,6 +308,26 @@ class Checkpointer:
   def close(self) -> None:
     self.manager.wait_until_finished()
     self.manager.close()
+
+
+_ABANDONED_READ = "Encountered error while reading array index"
+
+
+def _quiet_abandoned_reads() -> None:
+  """After a failed restore, the other arrays' read coroutines fail too and are garbage-collected
+  unawaited; Python prints each as "Exception ignored in: <coroutine ...>" with a traceback and the
+  60-line storage spec. Those repeat the failure already reported in one line, so only they are
+  silenced (every other unraisable exception still reaches the previous hook)."""
+  prev = sys.unraisablehook
+  if getattr(prev, "_ddvla_quiet_reads", False):
+    return
+
+  def hook(unraisable):
+    if unraisable.exc_value is not None and str(unraisable.exc_value).startswith(_ABANDONED_READ):
+      return
+    prev(unraisable)
+  hook._ddvla_quiet_reads = True
+  sys.unraisablehook = hook
 
 
 def _restore_failure(step_dir: str, e: BaseException) -> str:

@@ -494,7 +494,10 @@ def _restore(ckpt, step: Optional[int], fallback: bool, abstract_params, abstrac
     try:
       params, opt_state, extra = ckpt.restore(s, abstract_params, abstract_opt)
       if not _params_finite(params):  # written before the guard existed
-        raise checkpoints.CheckpointError(f"checkpoint step {s} in {ckpt.directory} holds non-finite params")
+        others = [t for t in steps if t != s]
+        raise checkpoints.CheckpointError(f"checkpoint step {s} holds non-finite params; other complete steps in "
+                                          f"{ckpt.directory}: {others or 'none'}"
+                                          + (" (choose one with --step=N)" if others else ""))
     except checkpoints.CheckpointError as e:
       if not fallback:
         raise TrainingError(f"{e}; or pass --fallback to resume from the newest step that restores (later "

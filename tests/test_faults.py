@@ -270,6 +270,40 @@ def test_a_corrupt_latest_checkpoint_is_named_with_the_other_steps(base, tmp_pat
   assert Policy.from_checkpoint(str(wd), step=12).step == 12
 
 
+def test_abandoned_sibling_reads_of_a_failed_restore_print_nothing(monkeypatch):
+  """A failed restore leaves the other arrays' read coroutines to be collected unawaited; each
+  printed "Exception ignored in: <coroutine ...>" with the storage spec (seen once in the test
+  above, depending on which read failed first). Only that message is silenced."""
+  from types import SimpleNamespace
+  from ddvla_jax import checkpoints
+  seen = []
+  monkeypatch.setattr(sys, "unraisablehook", seen.append)
+  checkpoints._quiet_abandoned_reads()
+  ours = SimpleNamespace(exc_value=Exception(checkpoints._ABANDONED_READ + ": (slice(0, 16, 1),)"))
+  other = SimpleNamespace(exc_value=RuntimeError("something else"))
+  sys.unraisablehook(ours)
+  sys.unraisablehook(other)
+  assert seen == [other]
+
+
+def test_a_non_finite_checkpoint_from_older_code_is_refused_on_resume(base, tmp_path, cache_env):
+  """Older code could commit an all-NaN step; resuming from it would train on NaN."""
+  import jax
+  import orbax.checkpoint as ocp
+  from ddvla_jax import checkpoints
+  wd = _copy(base, tmp_path)
+  ckpt = checkpoints.Checkpointer(str(wd), async_save=False)
+  item = ckpt.manager.restore(16, args=ocp.args.Composite(params=ocp.args.StandardRestore(),
+                                                          opt_state=ocp.args.StandardRestore(),
+                                                          extra=ocp.args.JsonRestore()))
+  ckpt.manager.delete(16)
+  nan = jax.tree_util.tree_map(lambda x: np.full(np.shape(x), np.nan, np.asarray(x).dtype), item["params"])
+  ckpt.save(16, nan, item["opt_state"], item["extra"], force=True)
+  ckpt.close()
+  p = run_module(TRAIN, *_args(wd, base_dataset(base), *RUN), env=cache_env, check=False)
+  _one_line_error(p, "checkpoint step 16 holds non-finite params", "[8, 12]", "--step=N", "--fallback")
+
+
 @pytest.mark.parametrize("how", [pytest.param("step", marks=pytest.mark.slow), "fallback"])
 def test_step_and_fallback_resume_from_an_earlier_step_and_match_the_reference(base, tmp_path, cache_env, how):
   wd = _copy(base, tmp_path)
@@ -410,17 +444,25 @@ def test_random_kills_resume_to_the_reference_params_and_metrics(base, tmp_path,
   rng = random.Random(seed)
   wd = tmp_path / "wd"
   args = _args(wd, dataset, *RUN)
-  points = []
-  for _ in range(kills):
+  points, outcomes = [], []
+  window = base["wall"]  # a whole run; shrunk to a launch that finished first (the base may have compiled cold)
+  # A launch that ends before its kill point is relaunched (at most 3x the kills in all).
+  while outcomes.count("killed") < kills and len(outcomes) < 3 * kills:
+    t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", TRAIN, *args], cwd=REPO, env=_env(cache_env),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    points.append(round(rng.uniform(0.2, base["wall"]), 2))
+    points.append(round(rng.uniform(0.2, window), 2))
     try:
       proc.wait(timeout=points[-1])
+      outcomes.append(f"exit {proc.returncode}")
+      window = max(1.0, min(window, time.perf_counter() - t0))
     except subprocess.TimeoutExpired:
       proc.send_signal(signal.SIGKILL)
       proc.wait()
-  why = f"FAULTS_SEED={seed}, kills at {points} s"
+      outcomes.append("killed")
+  why = f"FAULTS_SEED={seed}, kills at {points} s: {outcomes}"
+  assert "killed" in outcomes, why  # else it tested nothing
+  assert all(o in ("killed", "exit 0") for o in outcomes), why
   run_module(TRAIN, *args, env=cache_env)
   _assert_same_params(_params(base["wd"], 16), _params(wd, 16))
   ref, got = _metrics(base["wd"]), _metrics(wd)
