@@ -38,8 +38,15 @@ from ddvla_jax._device import device_name
 
 SUITES = ("spatial", "object", "goal", "long")
 
-_WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir (meta/ + checkpoints/).")
-_STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: latest complete).")
+
+
+def _flag(define, name, *args, **kwargs):
+  # train.py defines --workdir and --step (same types) too; one process (the test suite) may import both.
+  return flags.FlagHolder(flags.FLAGS, flags.FLAGS[name]) if name in flags.FLAGS else define(name, *args, **kwargs)
+
+
+_WORKDIR = _flag(flags.DEFINE_string, "workdir", None, "Training workdir (meta/ + checkpoints/).")
+_STEP = _flag(flags.DEFINE_integer, "step", None, "Checkpoint step (default: latest complete).")
 _SUITE = flags.DEFINE_string("suite", "spatial", "spatial | object | goal | long | all.")
 _VARIANT = flags.DEFINE_string("variant", None, "OOD variant name (see ddvla_jax.envs), e.g. lang, vision, layout.")
 _TASKS = flags.DEFINE_list("tasks", None, "Task ids to run (default: all 10).")
