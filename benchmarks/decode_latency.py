@@ -60,7 +60,7 @@ _DEVICE_SPECS = {"H200": (4.8e12, 989e12), "H100": (3.35e12, 989e12), "H800": (3
 # ----------------------------------------------------------------------------- decode loops
 
 def _fallback_decode(logits_fn, rng, *, batch_size, length, num_classes, steps):
-  """Argmax-commit loop with DESIGN's cosine count (used only without ddvla_jax.decoding)."""
+  """Argmax-commit loop with the cosine count of docs/design.md (used only without ddvla_jax.decoding)."""
   del rng
   mask_id = num_classes
 

@@ -1,4 +1,4 @@
-"""Action-token decoders, each a single `jax.lax.fori_loop` (DESIGN "Decoding").
+"""Action-token decoders, each a single `jax.lax.fori_loop` (docs/design.md, "Decoding").
 
 * `decode`: discrete-diffusion decoding with adaptive order and secondary
   re-masking (paper Sec. "Adaptive Decoding and Secondary Re-Masking").
@@ -89,7 +89,7 @@ class DecodeConfig:
     ranking: "max_confidence", "confidence_gap" or "random".
     remask: secondary re-masking on/off.
     eta_max: re-masking threshold at the end: eta_k = eta_max * k / T.
-    variant: "design" (DESIGN.md) or "maskgit" (the released code).
+    variant: "design" (the rule of docs/design.md, "Decoding") or "maskgit" (the released code).
   """
   steps: int = 12
   schedule: str = "cosine"
@@ -346,7 +346,7 @@ def decode_with_prefix(prefix_fn: Callable[[], Any], actions_fn: Callable[[Any, 
   `actions_fn(cache, tokens [B, L] int32) -> logits [B, L, K]` is the T passes.
 
   The cache is a loop constant: never recomputed, never written by the
-  action passes (the prefix does not attend to actions, DESIGN "Sequence").
+  action passes (the prefix does not attend to actions, docs/design.md "Sequence layout").
   """
   cache = prefix_fn()
   return decode(lambda tokens: actions_fn(cache, tokens), rng, batch_size=batch_size, length=length,

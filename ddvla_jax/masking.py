@@ -2,7 +2,7 @@
 
 This module is the single home of three things the paper's method rests on:
 
-* `attention_mask`: which token may attend to which (DESIGN "Sequence").
+* `attention_mask`: which token may attend to which (docs/design.md, "Sequence layout").
   Segment 0 is the vision-language(-proprio) prefix, segment 1 the L action
   tokens. In the default mode a prefix token sees earlier prefix tokens only
   (causal), an action token sees the whole prefix and every action token
@@ -116,7 +116,7 @@ def mask_ratio(schedule: str, t: jax.Array) -> jax.Array:
 
 def corrupt(tokens: jax.Array, rng: jax.Array, mask_id: int,
             schedule: str = "cosine") -> Tuple[jax.Array, jax.Array]:
-  """Training corruption of action tokens (DESIGN "Training").
+  """Training corruption of action tokens (docs/design.md, "Training objective").
 
   Args:
     tokens: `[B, L]` int32 clean action tokens.

@@ -12,7 +12,7 @@ Three objectives share one network and one step:
   one ([MASK] acts as the start symbol), causal attention over the action
   block, next-token cross-entropy on every position.
 
-`unmasked_loss_weight` (DESIGN option, default 0) adds a loss on the
+`unmasked_loss_weight` (an option, docs/design.md; default 0) adds a loss on the
 positions that were left unmasked, so the probability that re-masking reads
 for committed tokens is trained.
 """

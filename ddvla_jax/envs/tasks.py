@@ -11,7 +11,7 @@ Clauses:
   ("joint_gt", joint, value): qpos of a hinge/slide joint above value
 Waypoints (see expert.py): eef target = per-axis body position + offset.
 
-Simplifications vs LIBERO (documented in docs/envs.md): objects are boxes;
+Simplifications vs LIBERO (documented in docs/mjx_envs.md): objects are boxes;
 "bowl"/"basket"/"rack" are flat supports, "in the bowl" means resting on it;
 spatial task 5 ("in the top drawer") is replaced by "in front of the wooden
 cabinet"; object-suite items share one box shape and differ by colours.

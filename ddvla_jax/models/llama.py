@@ -5,8 +5,8 @@ The model is a decoder-only Llama-2 (RMSNorm, rotary embeddings with the HF
 embeddings). Llama-3-style rotary scaling (`rope_scaling`, types "linear" and
 "llama3", HF semantics) rescales the rotary frequencies; see `RopeScaling`. Unlike a plain LM it takes the attention mask from the caller
 (`ddvla_jax.masking.attention_mask` builds it), because the discrete diffusion
-policy needs a prefix-causal / action-bidirectional pattern (DESIGN
-"Sequence").
+policy needs a prefix-causal / action-bidirectional pattern (docs/design.md,
+"Sequence layout and attention").
 
 KV cache. One fixed-size buffer serves both discrete diffusion and the AR
 baseline: `init_cache(config, batch, max_len)` gives per-layer k/v of shape
