@@ -4,8 +4,9 @@ Checked: markdown links and images (`[text](target)`, relative to the file that
 holds them) and paths in code spans and code blocks that start with a top-level
 directory of the repository (`ddvla_jax/...`, `docs/...`, `benchmarks/...`,
 relative to the repository root). Web links, anchors, absolute paths and
-placeholders (`checkpoints/<step>/`, `contact_sheet_{a,b}.png`, `...`) and output
-paths of commands (`--out=benchmarks/results/new.json`) are skipped.
+placeholders (`checkpoints/<step>/`, `contact_sheet_{a,b}.png`, `...`) are
+skipped, and so are paths a command writes (`--out=benchmarks/results/new.json`,
+`OUT=benchmarks/results/dir`).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ _MD_LINK = re.compile(r"!?\[[^\]\n]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)
 _REPO_PATH = re.compile(r"(?<![\w./~$-])((?:%s)/[\w./-]*)" % "|".join(TOP_DIRS))
 _PLACEHOLDER_NEXT = set("{<*[$")
 # A command's output path is written by the command, not a link: `--out=benchmarks/results/x.json`.
-_OUTPUT_ARG = re.compile(r"(--(out|md|output|workdir)[= ]|>\s*)$")
+_OUTPUT_ARG = re.compile(r"(--(out|md|output|workdir)[= ]|\bout=|>\s*)$", re.I)
 
 
 def doc_files(repo: Path = REPO) -> List[Path]:
@@ -95,7 +96,7 @@ def test_checker_finds_broken_links(tmp_path):
   (tmp_path / "README.md").write_text(
       "see [a](docs/a.md#top), [web](https://example.com), `ddvla_jax/real.py:12`, `docs/<name>.md`\n"
       "[gone](docs/gone.md) and `ddvla_jax/missing.py`, `python -m x --out=benchmarks/results/new.json`\n"
-      "`bash benchmarks/none.sh PART`\n"
+      "`bash benchmarks/none.sh PART`, `OUT=benchmarks/results/new2 bash x.sh`\n"
       "```\ncat docs/also_gone.md\n```\n[up](../outside.md)\n")
   bad = broken_links([tmp_path / "README.md"])
   assert [b.split(": ", 1)[1] for b in bad] == [
