@@ -99,6 +99,8 @@ class Policy:
     decoder: `diffusion` or `ar` (the objective it was trained with).
     crop_scale: eval center-crop scale (< 1 when trained with random crops).
     prompt_template: OpenVLA-style template with `{instruction}`.
+    source_image_size: side of the camera images it was trained on (MJX demos are rendered at
+      `data.render_size`; evaluation renders at this size), 0 = unknown.
     step: checkpoint step (for result files).
     on_bad_prompt: 'warn' (once per kind and policy) or 'error' (ValueError) for an empty
       instruction, one whose words are all out of the vocabulary, or one cut at max_prompt_len;
@@ -116,6 +118,7 @@ class Policy:
   prompt_template: Optional[str] = None
   step: Optional[int] = None
   on_bad_prompt: str = "warn"
+  source_image_size: int = 0
 
   def __post_init__(self):
     if self.decoder not in DECODERS:
@@ -317,7 +320,8 @@ class Policy:
     kwargs = dict(decode_config=dec, decoder="ar" if objective == "ar" else "diffusion",
                   attention=model_config.attention,
                   crop_scale=float(cfg["data"].get("crop_scale", 1.0)) if cfg["data"].get("augment", False) else 1.0,
-                  prompt_template=cfg["model"].get("prompt_template"), step=step)
+                  prompt_template=cfg["model"].get("prompt_template"), step=step,
+                  source_image_size=int(cfg["data"].get("render_size", 0) or 0))
     kwargs.update(overrides)
     return cls(params=params, config=model_config, action_tokenizer=tok, text_tokenizer=text_tok,
                norm_stats=stats, **kwargs)
