@@ -43,6 +43,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from ddvla_jax import fileio
+
 META_FORMAT = 1
 META_DIR = "meta"
 CKPT_DIR = "checkpoints"
@@ -52,34 +54,10 @@ class CheckpointError(RuntimeError):
   """A workdir or checkpoint that cannot be used, with the reason."""
 
 
-def _umask() -> int:
-  # os.umask can only be read by setting it; done once per call at startup, before
-  # any orbax writer thread of this process exists.
-  mask = os.umask(0o022)
-  os.umask(mask)
-  return mask
-
-
-def _normal_mode(path: str) -> None:
-  """chmod `path` to what open()/mkdir() would have given it (mkstemp/mkdtemp use 0600/0700)."""
-  os.chmod(path, (0o777 if os.path.isdir(path) else 0o666) & ~_umask())
-
-
-def _atomic_write(path: str, text: str) -> None:
-  """Writes `text` to `path` through a temp file and a rename: a kill leaves the old file or the new one."""
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp_")
-  try:
-    with os.fdopen(fd, "w") as f:
-      f.write(text)
-      f.flush()
-      os.fsync(f.fileno())
-    _normal_mode(tmp)
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
+# One crash-safe writer for the whole package (`fileio`); the old private names stay for callers.
+_umask = fileio.umask
+_normal_mode = fileio.normal_mode
+_atomic_write = fileio.atomic_write
 
 
 def meta_path(workdir: str, name: str) -> str:

@@ -11,7 +11,7 @@ import pytest
 tfds = pytest.importorskip("tensorflow_datasets")
 
 from ddvla_jax.data import augment as aug  # noqa: E402
-from ddvla_jax.data import pipeline, rlds, stats  # noqa: E402
+from ddvla_jax.data import pipeline, rlds, spec, stats, tfrecord, writer  # noqa: E402
 
 LENGTHS = (7, 9, 5)
 SIZE = 32
@@ -55,7 +55,7 @@ def png_dir(tmp_path_factory, episodes):
 def _features_spec(features):
   """Flattened (path -> type, shape, dtype, encoding) for comparing feature dicts, docs ignored."""
   out = {}
-  for path, f in rlds._flatten_features(features).items():
+  for path, f in spec.flatten_features(features).items():
     if isinstance(f, (tfds.features.Dataset, tfds.features.FeaturesDict)):
       out[path] = type(f).__name__
     else:
@@ -79,7 +79,7 @@ def _build_tfds(data_dir, name, features, examples, file_format="array_record"):
   b = cls(data_dir=str(data_dir), file_format="array_record")
   b.download_and_prepare(download_dir=str(data_dir / "dl"))
   if file_format == "tfrecord":
-    rlds._array_record_to_tfrecord(b.data_dir)
+    writer.array_record_to_tfrecord(b.data_dir)
   return str(b.data_dir)
 
 
@@ -175,7 +175,7 @@ def test_tfrecord_is_read_without_tensorflow(tmp_path, episodes, png_dir):
     for k in ("image", "wrist_image", "state", "action"):
       np.testing.assert_array_equal(a[k], b[k])
   # record framing and CRCs are TFRecord's (length, masked crc32c of length, data, masked crc32c of data)
-  src = rlds._TFRecordSource(ds.builder.info.splits["train"].filepaths, verify_crc=True)
+  src = tfrecord.TFRecordSource(ds.builder.info.splits["train"].filepaths, verify_crc=True)
   assert len(src) == len(episodes) and len(src[2]) > 0
 
 
@@ -505,10 +505,10 @@ def test_window_dataset_is_a_grain_random_access_source(episodes):
 
 
 def test_crc32c_matches_the_standard_check_value():
-  assert rlds._crc32c_py(b"123456789") == 0xE3069283  # CRC-32C check value
-  assert rlds._crc32c(b"123456789") == 0xE3069283
+  assert tfrecord.crc32c_py(b"123456789") == 0xE3069283  # CRC-32C check value
+  assert tfrecord.crc32c(b"123456789") == 0xE3069283
   data = bytes(range(256)) * 3
-  assert rlds._crc32c_py(data) == rlds._crc32c(data)
+  assert tfrecord.crc32c_py(data) == tfrecord.crc32c(data)
 
 
 def test_lowdim_index_cached_on_disk(tmp_path, episodes):
@@ -528,3 +528,30 @@ def test_lowdim_index_cached_on_disk(tmp_path, episodes):
       np.testing.assert_array_equal(again.lowdim(i)[k], first.lowdim(i)[k])
   with pytest.raises(AssertionError, match="records read"):
     again.step_images(0, 0)  # images still come from the records
+  # The cache gets the umask's normal mode (mkstemp alone would leave it 0600).
+  want = 0o666 & ~_current_umask()
+  assert os.stat(os.path.join(d, cached[0])).st_mode & 0o777 == want
+
+
+def _current_umask():
+  mask = os.umask(0o022)
+  os.umask(mask)
+  return mask
+
+
+def test_episode_sources_satisfy_the_protocol(tmp_path, episodes):
+  from ddvla_jax.data.source import EpisodeSource
+  mem = pipeline.InMemoryEpisodes(episodes)
+  disk = rlds.open_dataset(rlds.write_episodes(str(tmp_path), episodes[:1], image_size=SIZE))
+  for src in (mem, disk):
+    assert isinstance(src, EpisodeSource)
+    assert pipeline.as_source(src) is src
+    low = src.lowdim(0)
+    t = low["action"].shape[0]
+    assert low["state"].shape == (t, 8) and len(low["instructions"]) == t
+    assert src.step_images(0, t - 1)["wrist_image"].shape == (SIZE, SIZE, 3)
+  class NotASource:  # has lowdim but not the rest of the protocol
+    def lowdim(self, i):
+      return {}
+  with pytest.raises(TypeError, match="EpisodeSource"):
+    pipeline.as_source(NotASource())

@@ -44,58 +44,16 @@ import collections
 import concurrent.futures
 import dataclasses
 import os
-from typing import Any, Sequence
+from typing import Sequence, Union
 
 import numpy as np
 
-from ddvla_jax.data import rlds as _rlds
 from ddvla_jax.data import stats as _stats
 from ddvla_jax.data.augment import augment, center_crop  # noqa: F401  (re-exported)
+from ddvla_jax.data.source import EpisodeSource, InMemoryEpisodes, as_source  # noqa: F401  (re-exported)
+from ddvla_jax.data.spec import IMAGE_KEYS, size_hw
 
 STATE_FORMAT = 1
-
-
-class InMemoryEpisodes:
-  """An episode source over a list of episode dicts (the demo generator's in-memory path).
-
-  Same interface as `rlds.RLDSDataset`: `len`, `lowdim(i)`, `step_images(i, t)`, `ds[i]`.
-  """
-
-  cache_key = None
-  cache_dir = None
-
-  def __init__(self, episodes: Sequence[dict]):
-    self._eps = [_rlds.validate_episode(e, i) for i, e in enumerate(episodes)]
-    if not self._eps:
-      raise ValueError("episodes is empty")
-
-  def __len__(self) -> int:
-    return len(self._eps)
-
-  def __getitem__(self, i: int) -> dict:
-    return self._eps[i]
-
-  def lowdim(self, i: int) -> dict:
-    e = self._eps[i]
-    n = e["action"].shape[0]
-    return {"state": e["state"], "action": e["action"], "language_instruction": e["language_instruction"],
-            "instructions": [e["language_instruction"]] * n}
-
-  def step_images(self, i: int, t: int) -> dict:
-    e = self._eps[i]
-    return {k: e[k][t] for k in _rlds.IMAGE_KEYS}
-
-
-def as_source(data):
-  """A dataset path -> `rlds.open_dataset`; a list of episode dicts -> `InMemoryEpisodes`; a source as is."""
-  if isinstance(data, (str, os.PathLike)):
-    return _rlds.open_dataset(data)
-  if isinstance(data, (list, tuple)):
-    return InMemoryEpisodes(data)
-  if hasattr(data, "lowdim") and hasattr(data, "step_images"):
-    return data
-  raise TypeError(f"data must be a dataset dir, a list of episode dicts or an episode source; got "
-                  f"{type(data).__name__}")
 
 
 def resize_image(image: np.ndarray, hw: tuple[int, int] | None) -> np.ndarray:
@@ -115,19 +73,19 @@ class WindowDataset:
   Also a valid grain `RandomAccessDataSource` (`__len__` / `__getitem__`).
   """
 
-  def __init__(self, source, *, horizon: int, stats: dict | None = None, image_size=None,
+  def __init__(self, source: Union[EpisodeSource, str, os.PathLike, Sequence[dict]], *, horizon: int,
+               stats: dict | None = None, image_size=None,
                filter_noops: bool = False, noop_threshold: float = 1e-4):
     if horizon < 1:
       raise ValueError(f"horizon must be >= 1; got {horizon}")
     self.source = as_source(source)
     self.horizon = int(horizon)
-    self.image_size = None if image_size is None else _rlds._size_hw(image_size)
+    self.image_size = None if image_size is None else size_hw(image_size)
     self.filter_noops = bool(filter_noops)
     self.stats = stats if stats is not None else _stats.get_stats(
         self.source, filter_noops=filter_noops, noop_threshold=noop_threshold)
     _stats.validate_stats(self.stats)
-    if hasattr(self.source, "preload_lowdim"):
-      self.source.preload_lowdim()
+    self.source.preload_lowdim()
     table: dict[str, int] = {}
     self._actions, self._proprio, self._steps, self._instr = [], [], [], []
     ep_ids, pos = [], []
@@ -162,7 +120,7 @@ class WindowDataset:
     e, p = (int(v) for v in self._index[int(i)])
     actions, mask = self.window(e, p)
     imgs = self.source.step_images(e, int(self._steps[e][p]))
-    images = np.stack([resize_image(np.asarray(imgs[k]), self.image_size) for k in _rlds.IMAGE_KEYS])
+    images = np.stack([resize_image(np.asarray(imgs[k]), self.image_size) for k in IMAGE_KEYS])
     return {"images": images, "proprio": self._proprio[e][p], "actions": actions, "action_pad_mask": mask,
             "instruction_ids": self._instr[e][p], "episode_index": np.int32(e), "step_index": np.int32(p)}
 

@@ -1,0 +1,86 @@
+"""Episode sources: what the window pipeline and the stats read episodes from.
+
+Two implementations: `reader.RLDSDataset` (a dataset on disk) and
+`InMemoryEpisodes` (a list of episode dicts, the demo generator's path).
+`as_source` turns what a caller passes (a path, a list, a source) into one.
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional, Protocol, Sequence, runtime_checkable
+
+from ddvla_jax.data.reader import open_dataset
+from ddvla_jax.data.spec import IMAGE_KEYS, validate_episode
+
+
+@runtime_checkable
+class EpisodeSource(Protocol):
+  """Random access to episodes by index, low-dim data and images apart.
+
+  With T the episode's number of steps:
+    len(src)                  number of episodes
+    src.lowdim(i)             {"state": [T, 8] float32, "action": [T, 7] float32,
+                               "instructions": list[str] of length T, "language_instruction": str}
+                              (RLDSDataset adds "file_path": str); no image is decoded
+    src.step_images(i, t)     {"image": [H, W, 3] uint8, "wrist_image": [H, W, 3] uint8}
+    src[i]                    the whole episode dict as in `spec.validate_episode`
+    src.preload_lowdim()      reads every episode's low-dim data up front (may be a no-op)
+    src.cache_key, cache_dir  identity and home of derived-data caches (stats, low-dim
+                              index), or None for a source that is not cached
+  """
+
+  cache_key: Optional[str]
+  cache_dir: Optional[str]
+
+  def __len__(self) -> int: ...
+
+  def __getitem__(self, i: int) -> dict: ...
+
+  def lowdim(self, i: int) -> dict: ...
+
+  def step_images(self, i: int, t: int) -> dict: ...
+
+  def preload_lowdim(self) -> None: ...
+
+
+class InMemoryEpisodes:
+  """An `EpisodeSource` over a list of episode dicts (validated by `spec.validate_episode`)."""
+
+  cache_key = None
+  cache_dir = None
+
+  def __init__(self, episodes: Sequence[dict]):
+    self._eps = [validate_episode(e, i) for i, e in enumerate(episodes)]
+    if not self._eps:
+      raise ValueError("episodes is empty")
+
+  def __len__(self) -> int:
+    return len(self._eps)
+
+  def __getitem__(self, i: int) -> dict:
+    return self._eps[i]
+
+  def lowdim(self, i: int) -> dict:
+    e = self._eps[i]
+    n = e["action"].shape[0]
+    return {"state": e["state"], "action": e["action"], "language_instruction": e["language_instruction"],
+            "instructions": [e["language_instruction"]] * n}
+
+  def step_images(self, i: int, t: int) -> dict:
+    e = self._eps[i]
+    return {k: e[k][t] for k in IMAGE_KEYS}
+
+  def preload_lowdim(self) -> None:
+    """Nothing to read: the episodes are in memory."""
+
+
+def as_source(data) -> EpisodeSource:
+  """A dataset path -> `open_dataset`; a list of episode dicts -> `InMemoryEpisodes`; a source as is."""
+  if isinstance(data, (str, os.PathLike)):
+    return open_dataset(data)
+  if isinstance(data, (list, tuple)):
+    return InMemoryEpisodes(data)
+  if isinstance(data, EpisodeSource):
+    return data
+  raise TypeError(f"data must be a dataset dir, a list of episode dicts or an episode source (see "
+                  f"data/source.py EpisodeSource); got {type(data).__name__}")
