@@ -48,19 +48,20 @@ def parse_args(argv=None):
   p.add_argument("--res", type=int, default=128, help="square image size for both cameras")
   p.add_argument("--steps", type=int, default=50, help="control steps per timed env rollout")
   p.add_argument("--repeats", type=int, default=3, help="timed repetitions (median reported)")
-  p.add_argument("--variants", nargs="+", default=["unrolled", "major", "unrolled_shadows"],
-                 help="renderer variants for --mode render: <layout>[_chunkN][_bchunkN][_shadows], "
-                      "layout in unrolled|major|minor (also e.g. minor, major_chunk8, unrolled_bchunk1024)")
+  p.add_argument("--renderers", nargs="+", default=["unrolled", "major", "unrolled_shadows"],
+                 help="renderer settings for --mode render: <layout>[_chunkN][_bchunkN][_shadows], "
+                      "layout in unrolled|major|minor (raycast.LAYOUTS; also e.g. minor, major_chunk8, "
+                      "unrolled_bchunk1024)")
   p.add_argument("--no-mjx-ray", action="store_true", help="skip the mjx.ray baseline")
   p.add_argument("--mjx-ray-batch", type=int, default=16)
   p.add_argument("--mjx-ray-res", type=int, default=64)
   p.add_argument("--tiny", action="store_true",
-                 help="CPU smoke run: B=4, 32x32, 3 steps, 3 repeats, default variant, rendered env only")
+                 help="CPU smoke run: B=4, 32x32, 3 steps, 3 repeats, default renderer, rendered env only")
   p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/env_throughput_<device>.json)")
   a = p.parse_args(argv)
   if a.tiny:
     a.batch, a.res, a.steps, a.repeats = [4], 32, 3, 3
-    a.variants = ["unrolled"]
+    a.renderers = ["unrolled"]
     a.mjx_ray_batch, a.mjx_ray_res = 4, 32
   return a
 
@@ -187,7 +188,8 @@ def _states(m, n):
           stack(lambda d: d.cam_xpos), stack(lambda d: d.cam_xmat.reshape(-1, 3, 3))), out
 
 
-def _variant_kwargs(name):
+def _renderer_kwargs(name):
+  """Renderer(**kw) for a setting name like "major_chunk8_shadows" (see --renderers)."""
   kw = {"layout": "unrolled"}
   for part in name.split("_"):
     if part in ("major", "minor", "unrolled"):
@@ -199,7 +201,7 @@ def _variant_kwargs(name):
     elif part == "shadows":
       kw["shadows"] = True
     else:
-      raise ValueError(f"unknown renderer variant part {part!r} in {name!r}")
+      raise ValueError(f"unknown renderer setting part {part!r} in {name!r}")
   return kw
 
 
@@ -216,12 +218,12 @@ def bench_render(args):
           "geom_types": {mujoco.mjtGeom(int(t)).name: int(c)
                          for t, c in zip(*np.unique(m.geom_type, return_counts=True))}}
   rows = []
-  for variant in args.variants:
-    kw = _variant_kwargs(variant)
+  for setting in args.renderers:
+    kw = _renderer_kwargs(setting)
     r = Renderer(m, cams, args.res, args.res, **kw)
     info.setdefault("visible_geoms", int(len(r.visible_geom_ids)))
     for b in args.batch:
-      row = {"variant": variant, "batch": b, "res": args.res, "views": len(cams)}
+      row = {"renderer": setting, "batch": b, "res": args.res, "views": len(cams)}
       try:
         tile = lambda x: jnp.asarray(np.resize(x, (b,) + x.shape[1:]), jnp.float32)
         inp = [tile(x) for x in (gx, gm, cx, cm)]
@@ -269,7 +271,7 @@ def _mjx_ray_baseline(m, datas, cam, args):
         geom_xpos=pick(lambda d: d.geom_xpos), geom_xmat=pick(lambda d: d.geom_xmat.reshape(-1, 3, 3)),
         cam_xpos=pick(lambda d: d.cam_xpos), cam_xmat=pick(lambda d: d.cam_xmat.reshape(-1, 3, 3)))
     r = Renderer(m, [cam], res, res)
-    dirs = jnp.asarray(r._cam_dirs[0])  # camera-frame pixel rays, as the renderer casts them
+    dirs = jnp.asarray(r.camera_rays[0])  # camera-frame pixel rays, as the renderer casts them
     cid = int(r.camera_ids[0])
 
     def one(dd):
@@ -306,9 +308,10 @@ def _table(result):
       cell = lambda x: f"{x['steps_per_s']:.0f}" if x and "steps_per_s" in x else (x or {}).get("error", "-")[:40]
       lines.append(f"| {b} | {cell(d.get(False))} | {cell(d.get(True))} |")
   if result.get("render"):
-    lines += ["", "| variant | B | ms/batch | env-frames/s (2 cams) | temp MB |", "|---|---|---|---|---|"]
+    lines += ["", "| renderer | B | ms/batch | env-frames/s (2 cams) | temp MB |", "|---|---|---|---|---|"]
     for r in result["render"]["rows"]:
-      lines.append(f"| {r['variant']} | {r['batch']} | {r.get('ms', r.get('error', '')[:40])} | "
+      # Results committed before the renderer setting had its own word call it "variant".
+      lines.append(f"| {r.get('renderer', r.get('variant'))} | {r['batch']} | {r.get('ms', r.get('error', '')[:40])} | "
                    f"{r.get('env_frames_per_s', '-')} | {r.get('xla_temp_mb', '-')} |")
   return "\n".join(lines)
 

@@ -37,7 +37,7 @@ case "$PART" in
     step 280 env_render $E --env-render on --batch 64 4096 1024 512 --out "$OUT/env_render.json"
     step 170 env_physics $E --env-render off --batch 64 4096 1024 512 --out "$OUT/env_physics.json"
     step 80 render_micro python3 benchmarks/env_throughput.py --mode render --batch 512 4096 \
-      --variants unrolled major --out "$OUT/render.json" ;;
+      --renderers unrolled major --out "$OUT/render.json" ;;
   train_eval)
     OUT="$OUT" SUITE=${SUITE:-spatial} STEPS=${STEPS:-2000} EPISODES=${EPISODES:-50} \
       TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 ${TRAIN_ARGS:-}" \

@@ -375,3 +375,20 @@ def test_suite_scene_segmentation_matches_mj_ray():
       ref = reference_segmentation(m, d, cam, 40, 40)
       assert len(np.unique(ref)) >= 4
       assert (seg[b, v] == ref).mean() >= 0.99, (b, cam)
+
+
+def test_camera_rays_are_the_raycast_pixel_rays_and_layouts_are_checked(model):
+  from ddvla_jax.envs import raycast
+  r = Renderer(model, CAMS, 6, 10)
+  rays = r.camera_rays
+  assert rays.shape == (2, 60, 3) and rays.dtype == np.float32 and (rays[..., 2] == -1).all()
+  for v, cam in enumerate(CAMS):
+    fovy = float(model.cam_fovy[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam)])
+    np.testing.assert_array_equal(rays[v], raycast.pixel_rays(fovy, 6, 10).astype(np.float32))
+  assert rays[0, 0, 0] < 0 < rays[0, 0, 1]  # pixel 0 is the top-left
+  rays[:] = 0  # a copy: the renderer's own rays are untouched
+  assert (r.camera_rays[..., 2] == -1).all()
+  with pytest.raises(ValueError, match="layout"):
+    Renderer(model, CAMS, 6, 10, layout="diagonal")
+  with pytest.raises(ValueError, match="layout"):
+    raycast.nearest((0.0, 0.0, 0.0), (0.0, 0.0, -1.0), {}, 0.0, id_mask=1, layout="diagonal")

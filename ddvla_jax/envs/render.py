@@ -8,14 +8,10 @@ gives the geom id (segmentation), depth and normal; the colour is the geom
 rgba under ambient + Lambertian (directional light and headlight) shading,
 with optional hard shadows from one shadow ray per pixel.
 
-Layout: the z-buffer is one float32 per pixel, the depth with the geom id
-packed into its lowest mantissa bits, so "nearest hit" is a plain min. By
-default ("unrolled") each pixel runs one elementwise chain over the visible
-geoms (geoms of a type are grouped statically, so each runs only its own
-test): XLA fuses it into one loop, memory stays O(B * V * P) and the
-[B, V, P, G] tensor never exists. "major"/"minor" layouts instead build one
-dense [geoms, pixels] block per type and min-reduce it. Shading then reads
-the hit geom's pose/colour per pixel and computes its analytic normal.
+Ray casting (hit tests, the packed-depth z-buffer and its XLA layouts, surface
+normals) is the pure module `raycast`; this module reads the scene from the
+MjModel once (`Renderer.__init__`), casts each camera's pixel rays through
+`raycast.nearest` and shades the hits.
 
 Conventions follow MuJoCo (and `mujoco.Renderer`): a camera looks along -z
 of its frame (cam_xmat columns are the camera axes in world), x right, y up,
@@ -35,138 +31,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from ddvla_jax.envs import raycast
+
 _T = mujoco.mjtGeom
-# Render groups: sphere and ellipsoid share one quadric test.
-_GROUPS = ("plane", "quadric", "capsule", "cylinder", "box")
-_TYPE_TO_GROUP = {
-    int(_T.mjGEOM_PLANE): "plane",
-    int(_T.mjGEOM_SPHERE): "quadric",
-    int(_T.mjGEOM_ELLIPSOID): "quadric",
-    int(_T.mjGEOM_CAPSULE): "capsule",
-    int(_T.mjGEOM_CYLINDER): "cylinder",
-    int(_T.mjGEOM_BOX): "box",
-}
-_GROUP_CODE = {g: i for i, g in enumerate(_GROUPS)}
-_EPS = 1e-9
-_MISS = 1e30  # depth key of "no hit" (finite, so id bits can be packed into it)
 _DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
-
-
-def _sqrt_pos(x):
-  return jnp.sqrt(jnp.maximum(x, 0.0))
-
-
-def _safe(d):
-  """Keeps a direction component away from 0 (sign preserving) for slab divides."""
-  return jnp.where(jnp.abs(d) < _EPS, jnp.where(d < 0, -_EPS, _EPS), d)
-
-
-# --- ray-primitive tests in the geom's (scaled) local frame -----------------
-# o = (ox, oy, oz): ray origin, d = (dx, dy, dz): ray direction (not normalised;
-# t is measured in units of d, and scaling the local axes leaves t unchanged,
-# so each geom's size is folded into its rotation: quadrics and boxes become
-# the unit sphere / cube, capsules and cylinders get unit radius).
-# s: remaining size parameters; each test returns the smallest front-face hit
-# t > near, or +inf.
-
-
-def _hit_plane(o, d, s, near):
-  ox, oy, oz = o
-  dx, dy, dz = d
-  t = -oz / jnp.where(dz < -_EPS, dz, -1.0)
-  x, y = ox + t * dx, oy + t * dy
-  ok = (dz < -_EPS) & (t > near)
-  ok &= (s[0] <= 0) | (jnp.abs(x) <= s[0])
-  ok &= (s[1] <= 0) | (jnp.abs(y) <= s[1])
-  return jnp.where(ok, t, jnp.inf)
-
-
-def _hit_quadric(o, d, s, near):
-  """Unit sphere (an ellipsoid after scaling its axes)."""
-  ox, oy, oz = o
-  dx, dy, dz = d
-  a = dx * dx + dy * dy + dz * dz
-  b = ox * dx + oy * dy + oz * dz
-  c = ox * ox + oy * oy + oz * oz - 1.0
-  disc = b * b - a * c
-  t = (-b - _sqrt_pos(disc)) / a
-  return jnp.where((disc >= 0) & (t > near), t, jnp.inf)
-
-
-def _round_side(o, d):
-  """Entry into the infinite unit-radius z-axis cylinder: (a, b, disc, t)."""
-  a = d[0] * d[0] + d[1] * d[1]
-  b = o[0] * d[0] + o[1] * d[1]
-  c = o[0] * o[0] + o[1] * o[1] - 1.0
-  disc = b * b - a * c
-  return a, b, disc, (-b - _sqrt_pos(disc)) / jnp.maximum(a, _EPS)
-
-
-def _hit_capsule(o, d, s, near):
-  """Unit-radius capsule along z, half-length s[1]; cylinder side + one cap."""
-  ox, oy, oz = o
-  dz = d[2]
-  h = s[1]
-  a, b, disc, t_side = _round_side(o, d)
-  z = oz + t_side * dz
-  # Ray (nearly) parallel to the axis: it enters through the cap it comes from.
-  z = jnp.where(a < _EPS, -dz, z)
-  side_ok = (disc >= 0) & (jnp.abs(z) <= h) & (a >= _EPS)
-  # Otherwise the entry, if any, is on the cap on the side of the cylinder entry.
-  cz = jnp.where(z > 0, h, -h)
-  qz = oz - cz
-  aa = a + dz * dz
-  bb = b + qz * dz
-  cc = ox * ox + oy * oy + qz * qz - 1.0
-  disc2 = bb * bb - aa * cc
-  t_cap = (-bb - _sqrt_pos(disc2)) / aa
-  cap_ok = (disc >= 0) | (a < _EPS)
-  cap_ok &= disc2 >= 0
-  t = jnp.where(side_ok, t_side, jnp.where(cap_ok, t_cap, jnp.inf))
-  return jnp.where(t > near, t, jnp.inf)
-
-
-def _hit_cylinder(o, d, s, near):
-  """Unit-radius cylinder along z, half-height s[1]; side + two flat caps."""
-  ox, oy, oz = o
-  dx, dy, dz = d
-  h = s[1]
-  a, _, disc, t_side = _round_side(o, d)
-  side_ok = (disc >= 0) & (a >= _EPS) & (jnp.abs(oz + t_side * dz) <= h)
-  t = jnp.where(side_ok & (t_side > near), t_side, jnp.inf)
-  dzs = _safe(dz)
-  cz = jnp.where(dz < 0, h, -h)  # the cap facing the ray
-  t_cap = (cz - oz) / dzs
-  x, y = ox + t_cap * dx, oy + t_cap * dy
-  cap_ok = (x * x + y * y <= 1.0) & (t_cap > near)
-  return jnp.minimum(t, jnp.where(cap_ok, t_cap, jnp.inf))
-
-
-def _hit_box(o, d, s, near):
-  """Unit cube [-1, 1]^3, slab method (entry/exit per axis written without
-  shared reciprocals so XLA can fuse the whole test into the reduction)."""
-  lo, hi = [], []
-  for i in range(3):
-    di = _safe(d[i])
-    sd = jnp.where(di < 0, -1.0, 1.0)
-    lo.append((-sd - o[i]) / di)
-    hi.append((sd - o[i]) / di)
-  t0 = jnp.maximum(jnp.maximum(lo[0], lo[1]), lo[2])
-  t1 = jnp.minimum(jnp.minimum(hi[0], hi[1]), hi[2])
-  return jnp.where((t0 <= t1) & (t0 > near), t0, jnp.inf)
-
-
-_HIT = {"plane": _hit_plane, "quadric": _hit_quadric, "capsule": _hit_capsule,
-        "cylinder": _hit_cylinder, "box": _hit_box}
-
-
-def _to_local(v, rot):
-  """v_local_j = sum_i v_i R_ij (R^T v) with explicit FMAs so XLA fuses it.
-
-  v: 3 arrays; rot: [..., 3, 3] array whose [..., i, j] broadcast against v.
-  """
-  return tuple(v[0] * rot[..., 0, j] + v[1] * rot[..., 1, j] + v[2] * rot[..., 2, j]
-               for j in range(3))
 
 
 def _as_mat(x, name, lead):
@@ -207,12 +75,10 @@ class Renderer:
     shininess, checker_dark: highlight exponent; brightness of dark cells.
     row_gather: how shading fetches the hit geom's data per pixel: "gather"
       or "onehot" (a small matmul; [P, G] one-hot memory per view).
-    layout: how the pixel x geom tests are laid out for XLA (same result,
-      the speed depends on the backend): "major" / "minor" = one dense
-      [geoms, pixels] / [pixels, geoms] block per geom type, min-reduced over
-      geoms; "unrolled" = one elementwise chain over pixels, geom after geom
-      (memory O(pixels) whatever XLA fuses; compile time grows with geoms;
-      the default, fastest on CPU).
+    layout: how the pixel x geom tests are laid out for XLA, one of
+      `raycast.LAYOUTS` (same images; speed and memory differ by backend, see
+      raycast.py): "unrolled" (the default, fastest on CPU), "major", "minor".
+      Only tests and benchmarks pick another.
     batch_chunk: if set, render batches in sequential chunks of this many
       states (lax.map) to bound memory on huge batches.
     geom_chunk: if set, test at most this many geoms of a type at once
@@ -238,7 +104,7 @@ class Renderer:
       raise ValueError("camera_names must name at least one camera, got []")
     if height <= 0 or width <= 0:
       raise ValueError(f"height and width must be positive, got {height}x{width}")
-    if layout not in ("major", "minor", "unrolled"):
+    if layout not in raycast.LAYOUTS:
       raise ValueError(f"layout must be 'major', 'minor' or 'unrolled', got {layout!r}")
     mask = np.asarray(geom_group_mask, dtype=bool)
     if mask.shape != (mujoco.mjNGROUP,):
@@ -269,17 +135,8 @@ class Renderer:
     self.camera_names = tuple(camera_names)
     self.camera_ids = np.asarray(cam_ids, np.int32)
     self.num_views = len(cam_ids)
-    # Pixel rays in camera frame with z = -1, so the ray parameter t is the depth.
-    hh, ww = self.height, self.width
-    ys = 1.0 - 2.0 * (np.arange(hh) + 0.5) / hh  # row 0 = top
-    xs = 2.0 * (np.arange(ww) + 0.5) / ww - 1.0
-    dirs = []
-    for cid in cam_ids:
-      tan_y = np.tan(np.deg2rad(float(m.cam_fovy[cid])) / 2.0)
-      tan_x = tan_y * ww / hh
-      gx, gy = np.meshgrid(xs * tan_x, ys * tan_y)
-      dirs.append(np.stack([gx, gy, -np.ones_like(gx)], -1).reshape(-1, 3))
-    self._cam_dirs = np.asarray(dirs, np.float32)  # [V, P, 3]
+    self._cam_dirs = np.asarray([raycast.pixel_rays(float(m.cam_fovy[cid]), self.height, self.width)
+                                 for cid in cam_ids], np.float32)  # [V, P, 3]
     self.znear = float(m.vis.map.znear * m.stat.extent)
 
     # Visible geoms.
@@ -295,7 +152,7 @@ class Renderer:
       mat_alpha = np.where(has_mat, np.asarray(m.mat_rgba)[np.maximum(matid, 0), 3], 1.0)
       visible &= mat_alpha > 0
     types = np.asarray(m.geom_type)
-    bad = [i for i in np.flatnonzero(visible) if int(types[i]) not in _TYPE_TO_GROUP]
+    bad = [i for i in np.flatnonzero(visible) if int(types[i]) not in raycast.TYPE_TO_GROUP]
     if bad:
       desc = ", ".join(f"{i} ({mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i)}: "
                        f"{_T(int(types[i])).name})" for i in bad[:5])
@@ -303,25 +160,17 @@ class Renderer:
                        f"visible geoms of other types: {desc}. Put them in a group that "
                        f"geom_group_mask hides, or set their rgba alpha to 0.")
     self.visible_geom_ids = np.flatnonzero(visible).astype(np.int32)
-    # Low mantissa bits of the packed depth key that hold the geom id: depth keeps
-    # 23 - bits bits (relative 2^-17 at 64 geoms), ample for nearest-hit picking.
-    self._id_bits = max(1, int(np.ceil(np.log2(self.ngeom + 1))))
-    if self._id_bits > 12:
-      raise ValueError(f"Renderer supports up to 4095 geoms, model has {self.ngeom}")
+    self._id_bits = raycast.id_bits(self.ngeom)  # packed z-buffer: see raycast.pack
     self._id_mask = (1 << self._id_bits) - 1
     self._default_rgba = rgba
     self._use_mat = use_mat
     self._mat_rgba = rgba[use_mat]
     self._default_size = np.array(m.geom_size, np.float32)
     self._types = types
-    self._group_ids = {}
-    for g in _GROUPS:
-      ids = [i for i in self.visible_geom_ids if _TYPE_TO_GROUP[int(types[i])] == g]
-      if ids:
-        self._group_ids[g] = np.asarray(ids, np.int32)
+    self._group_ids = raycast.group_ids(types, self.visible_geom_ids)
     code = np.full((self.ngeom + 1,), -1, np.int32)  # last slot: background
     for g, ids in self._group_ids.items():
-      code[ids] = _GROUP_CODE[g]
+      code[ids] = raycast.GROUP_CODE[g]
     self._group_code = code
 
     ld = np.asarray(light_dir, np.float32)
@@ -386,6 +235,12 @@ class Renderer:
     return rgba.at[..., idx, :].set(jnp.where(is_default, self._mat_rgba, sub))
 
   @property
+  def camera_rays(self) -> np.ndarray:
+    """[V, H * W, 3] float32 pixel ray directions in each view's camera frame (z = -1, row-major
+    from the top-left pixel): the rays `trace` casts, rotated by cam_xmat into the world."""
+    return self._cam_dirs.copy()
+
+  @property
   def default_rgba(self) -> np.ndarray:
     """[G, 4] colours drawn without an override (materials resolved)."""
     return self._default_rgba.copy()
@@ -426,113 +281,17 @@ class Renderer:
   # --- core ------------------------------------------------------------------
 
   def _geom_params(self, geom_xpos, geom_xmat, geom_size):
-    """Per-type geom (pos [Gk,3], scaled rot [Gk,3,3], size [Gk,3], ids [Gk]) for one env.
-
-    rot columns are divided by the geom's axis scales (see the hit tests), so
-    R'^T (x - pos) maps the geom to its unit shape.
-    """
-    out = {}
-    for g, ids in self._group_ids.items():
-      pos = geom_xpos[ids]
-      rot = geom_xmat[ids]
-      size = jnp.maximum(geom_size[ids], 1e-9)
-      if g == "quadric":
-        is_sphere = jnp.asarray(self._types[ids] == int(_T.mjGEOM_SPHERE))[:, None]
-        scale = jnp.where(is_sphere, size[:, :1], size)
-      elif g == "box":
-        scale = size
-      elif g in ("capsule", "cylinder"):
-        scale = jnp.broadcast_to(size[:, :1], size.shape)
-        size = size / size[:, :1]  # half-length in radii
-      else:
-        scale = jnp.ones_like(size)
-      out[g] = (pos, rot / scale[:, None, :], size, jnp.asarray(ids, jnp.int32))
-    return out
+    """One env's visible geoms as `raycast.geom_params` (per hit-test group)."""
+    return raycast.geom_params(self._group_ids, self._types, geom_xpos, geom_xmat, geom_size)
 
   def _nearest(self, origin, dirs, params, near):
-    """Nearest hit over all visible geoms for rays origin + t * dirs.
-
-    origin: 3 arrays, each [] (shared) or [P] (per pixel); dirs: 3 arrays,
-    each [P] or [] (shared). Returns (t [P] (inf: no hit), geom_id [P] (-1)).
-
-    The z-buffer is one float32 per pixel: the depth with its lowest
-    `_id_bits` mantissa bits replaced by the geom id (see `_pack`), so the
-    nearest hit is a plain min and every layout is a single-output chain or
-    reduction (XLA:CPU runs two-output chains ~10x slower).
-    """
-    if self.layout == "unrolled":
-      key = self._nearest_unrolled(origin, dirs, params, near)
-    else:
-      key = self._nearest_dense(origin, dirs, params, near)
-    # One materialised key array: without the barrier XLA may fuse (= re-run)
-    # the whole geom loop into each consumer of the unpacked depth and id.
-    return self._unpack(jax.lax.optimization_barrier(key))
-
-  def _pack(self, t, ids):
-    """Depth t (> 0, inf = miss) and geom ids -> one order-preserving float32 key."""
-    t = jnp.minimum(t, _MISS)
-    bits = jax.lax.bitcast_convert_type(t, jnp.int32)
-    bits = (bits & ~self._id_mask) | ids
-    return jax.lax.bitcast_convert_type(bits, jnp.float32)
-
-  def _unpack(self, key):
-    bits = jax.lax.bitcast_convert_type(key, jnp.int32)
-    hit = key < 0.5 * _MISS
-    t = jax.lax.bitcast_convert_type(bits & ~self._id_mask, jnp.float32)
-    return jnp.where(hit, t, jnp.inf), jnp.where(hit, bits & self._id_mask, -1)
-
-  def _nearest_dense(self, origin, dirs, params, near):
-    """Per geom type a dense [geoms, pixels] ("major") or [pixels, geoms] block, min-reduced."""
-    major = self.layout == "major"
-    px = (lambda x: x[None]) if major else (lambda x: x[:, None])
-    gx = (lambda x: x[:, None]) if major else (lambda x: x[None])
-    origin = tuple(px(x) if jnp.ndim(x) else x for x in origin)
-    dirs = tuple(px(x) if jnp.ndim(x) else x for x in dirs)
-    red = 0 if major else 1
-
-    def block(g, pos, rot, size, ids, valid):
-      pos, rot, size, ids, valid = gx(pos), gx(rot), gx(size), gx(ids), gx(valid)
-      o = _to_local(tuple(origin[i] - pos[..., i] for i in range(3)), rot)
-      d = _to_local(dirs, rot)
-      t = _HIT[g](o, d, tuple(size[..., i] for i in range(3)), near)
-      return jnp.min(self._pack(jnp.where(valid, t, jnp.inf), ids), axis=red)
-
-    best = None
-    for g, (pos, rot, size, ids) in params.items():
-      k, c = ids.shape[0], self.geom_chunk
-      valid = jnp.ones_like(ids, bool)
-      if c is None or k <= c:
-        cur = block(g, pos, rot, size, ids, valid)
-      else:  # bounded memory: scan over chunks of c geoms (padding repeats geom 0, masked)
-        n = -(-k // c)
-        pad = n * c - k
-        padded = [jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])])
-                  for x in (pos, rot, size, ids)]
-        padded.append(jnp.concatenate([valid, jnp.zeros((pad,), bool)]))
-        chunks = [x.reshape((n, c) + x.shape[1:]) for x in padded]
-        first = block(g, *[x[0] for x in chunks])
-        cur, _ = jax.lax.scan(lambda acc, xs: (jnp.minimum(acc, block(g, *xs)), None), first,
-                              [x[1:] for x in chunks])
-      best = cur if best is None else jnp.minimum(best, cur)
-    return best
-
-  def _nearest_unrolled(self, origin, dirs, params, near):
-    """One elementwise chain over pixels, geom after geom (running z-buffer):
-    memory is O(pixels) by construction, whatever XLA fuses."""
-    best = None
-    for g, (pos, rot, size, ids) in params.items():
-      for k in range(ids.shape[0]):
-        o = _to_local(tuple(origin[i] - pos[k, i] for i in range(3)), rot[k])
-        d = _to_local(dirs, rot[k])
-        key = self._pack(_HIT[g](o, d, tuple(size[k, i] for i in range(3)), near), ids[k])
-        best = key if best is None else jnp.minimum(best, key)
-    shape = jnp.broadcast_shapes(*(jnp.shape(x) for x in (*dirs, *origin)))
-    return jnp.broadcast_to(best, shape)
+    """`raycast.nearest` with this renderer's id packing, layout and geom_chunk."""
+    return raycast.nearest(origin, dirs, params, near, id_mask=self._id_mask, layout=self.layout,
+                           geom_chunk=self.geom_chunk)
 
   def _trace_view(self, cam_pos, cam_rot, cam_dirs, params):
     """cam_pos [3], cam_rot [3,3], cam_dirs [P,3] -> t [P], geom_id [P], world dirs."""
-    dw = tuple(cam_dirs[:, 0] * cam_rot[i, 0] + cam_dirs[:, 1] * cam_rot[i, 1]
-               + cam_dirs[:, 2] * cam_rot[i, 2] for i in range(3))
+    dw = raycast.camera_to_world(cam_dirs, cam_rot)
     if not params:
       p = cam_dirs.shape[0]
       return jnp.full((p,), jnp.inf), jnp.full((p,), -1, jnp.int32), dw
@@ -572,42 +331,9 @@ class Renderer:
     return table[idx]
 
   def _normals(self, hit, row):
-    """World normals and local hit points (3 arrays [P] each) from table rows [P, 21].
-
-    Written componentwise (no per-pixel matmuls) so it stays one fused loop.
-    """
-    pos = [row[:, i] for i in range(3)]
-    rot = row[:, 3:12].reshape(-1, 3, 3)
-    s = [row[:, 12 + i] for i in range(3)]
-    code = row[:, 18]
-    p = _to_local(tuple(hit[i] - pos[i] for i in range(3)), rot)
-    zero, one = jnp.zeros_like(p[0]), jnp.ones_like(p[0])
-    # quadric: gradient of sum (p_i / s_i)^2
-    n_quad = [p[i] / (s[i] * s[i]) for i in range(3)]
-    # capsule: away from the axis segment
-    n_caps = [p[0], p[1], p[2] - jnp.clip(p[2], -s[1], s[1])]
-    # cylinder: side or flat cap, whichever surface the point is closer to
-    radial = jnp.sqrt(p[0] * p[0] + p[1] * p[1])
-    on_cap = jnp.abs(jnp.abs(p[2]) - s[1]) < jnp.abs(radial - s[0])
-    n_cyl = [jnp.where(on_cap, zero, p[0]), jnp.where(on_cap, zero, p[1]),
-             jnp.where(on_cap, jnp.sign(p[2]), zero)]
-    # box: the face whose normalised coordinate is largest
-    q = [jnp.abs(p[i]) / s[i] for i in range(3)]
-    kx = (q[0] >= q[1]) & (q[0] >= q[2])
-    ky = ~kx & (q[1] >= q[2])
-    kz = ~kx & ~ky
-    n_box = [jnp.where(k, jnp.sign(p[i]), zero) for i, k in enumerate((kx, ky, kz))]
-    n_plane = [zero, zero, one]
-    n = []
-    for i in range(3):
-      v = n_plane[i]
-      for name, cand in (("quadric", n_quad), ("capsule", n_caps), ("cylinder", n_cyl),
-                         ("box", n_box)):
-        v = jnp.where(code == _GROUP_CODE[name], cand[i], v)
-      n.append(v)
-    nw = [n[0] * rot[:, i, 0] + n[1] * rot[:, i, 1] + n[2] * rot[:, i, 2] for i in range(3)]
-    inv = jax.lax.rsqrt(jnp.maximum(nw[0] ** 2 + nw[1] ** 2 + nw[2] ** 2, 1e-24))
-    return [x * inv for x in nw], p
+    """World normals and local hit points (3 arrays [P] each) from table rows [P, 21]."""
+    return raycast.surface_normals(hit, [row[:, i] for i in range(3)], row[:, 3:12].reshape(-1, 3, 3),
+                                   [row[:, 12 + i] for i in range(3)], row[:, 18])
 
   def _shade_env(self, t, gid, geom_xpos, geom_xmat, cam_xpos, cam_xmat, geom_size, geom_rgba,
                  geom_look):
@@ -618,8 +344,7 @@ class Renderer:
     to_light = jnp.asarray(self._to_light)
 
     def view(t, gid, cam_pos, cam_rot, cam_dirs):
-      d = tuple(cam_dirs[:, 0] * cam_rot[i, 0] + cam_dirs[:, 1] * cam_rot[i, 1]
-                + cam_dirs[:, 2] * cam_rot[i, 2] for i in range(3))
+      d = raycast.camera_to_world(cam_dirs, cam_rot)
       hit_any = gid >= 0
       tt = jnp.where(hit_any, t, 0.0)
       hit = [cam_pos[i] + tt * d[i] for i in range(3)]
