@@ -28,80 +28,29 @@ shared --compile-cache, e.g. `--batch-sizes 1 --append`, then 8, then 32.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
-import platform
-import statistics
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import flax.linen as nn  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ddvla_jax.models import llama as llama_lib  # noqa: E402
-
-try:
-  from ddvla_jax import decoding
-except ImportError:  # decoder not written yet: argmax-commit loop with the same passes
-  decoding = None
+from ddvla_jax import benchmarking as bench
+from ddvla_jax import decoding, hardware
+from ddvla_jax.models import llama as llama_lib
+from ddvla_jax.weights.random import tree_bytes
 
 VARIANTS = ("a", "a_write", "b", "c", "d")
 LAYOUTS = ("separate", "fused")
-# (HBM bytes/s, dense bf16 FLOP/s) by device-kind substring; --hbm-bandwidth / --peak-flops override.
-_DEVICE_SPECS = {"H200": (4.8e12, 989e12), "H100": (3.35e12, 989e12), "H800": (3.35e12, 989e12),
-                 "A100": (2.0e12, 312e12)}
 
 
 # ----------------------------------------------------------------------------- decode loops
 
-def _fallback_decode(logits_fn, rng, *, batch_size, length, num_classes, steps):
-  """Argmax-commit loop with the cosine count of docs/design.md (used only without ddvla_jax.decoding)."""
-  del rng
-  mask_id = num_classes
-
-  def body(k, tokens):
-    logits = logits_fn(tokens).astype(jnp.float32)
-    conf = jnp.max(jax.nn.softmax(logits, -1), -1)
-    cand = jnp.argmax(logits, -1).astype(jnp.int32)
-    masked = tokens == mask_id
-    n_masked = jnp.floor(length * jnp.cos(0.5 * jnp.pi * (k + 1) / steps)).astype(jnp.int32)
-    score = jnp.where(masked, conf, jnp.inf)
-    thresh = jnp.sort(score, -1)[:, jnp.clip(n_masked, 0, length - 1)][:, None]
-    keep = (score >= thresh) | (k == steps - 1)
-    return jnp.where(masked & keep, cand, tokens)
-
-  tokens0 = jnp.full((batch_size, length), mask_id, jnp.int32)
-  return jax.lax.fori_loop(0, steps, body, tokens0), {}
-
-
 def _decode(logits_fn, rng, *, batch_size, length, num_classes, steps):
-  if decoding is None:
-    return _fallback_decode(logits_fn, rng, batch_size=batch_size, length=length,
-                            num_classes=num_classes, steps=steps)
   return decoding.decode(logits_fn, rng, batch_size=batch_size, length=length,
                          num_classes=num_classes, config=decoding.DecodeConfig(steps=steps))
-
-
-def _decode_ar(step_fn, rng, init_carry, *, batch_size, length, num_classes):
-  if decoding is not None:
-    return decoding.decode_autoregressive(step_fn, rng, init_carry, batch_size=batch_size,
-                                          length=length, num_classes=num_classes)
-
-  def body(i, state):
-    tokens, prev, carry = state
-    logits, carry = step_fn(carry, prev, i)
-    tok = jnp.argmax(logits, -1).astype(jnp.int32)
-    return jax.lax.dynamic_update_index_in_dim(tokens, tok, i, 1), tok, carry
-
-  state0 = (jnp.zeros((batch_size, length), jnp.int32),
-            jnp.full((batch_size,), num_classes, jnp.int32), init_carry)
-  tokens, _, carry = jax.lax.fori_loop(0, length, body, state0)
-  return tokens, carry
 
 
 # ----------------------------------------------------------------------------- variants
@@ -172,7 +121,7 @@ def build_variant(name, cfg, *, batch, prefix_len, action_len, num_classes, step
             attn_mask=mask, cache=cache, cache_index=slot, return_logits=False)
         return head_logits(hidden, head)[:, 0], cache
 
-      return _decode_ar(step_fn, rng, cache, batch_size=b, length=l, num_classes=k)[0]
+      return decoding.decode_autoregressive(step_fn, rng, cache, batch_size=b, length=l, num_classes=k)[0]
 
     return fn, 1 + l
 
@@ -208,32 +157,23 @@ def init_params(cfg, num_classes, seed=0):
 
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--out", required=True, help="JSON results path")
-  ap.add_argument("--md", default=None, help="also write a markdown table here")
-  ap.add_argument("--tiny", action="store_true", help="tiny model and shapes (CPU smoke run)")
+  bench.add_common_args(ap)  # --out --md --tiny --repeats --warmup --hbm-bandwidth --peak-flops --compile-cache
   ap.add_argument("--variants", default=",".join(VARIANTS))
   ap.add_argument("--batch-sizes", default=None, help="default 1,8,32 (tiny: 2)")
   ap.add_argument("--prefix-len", type=int, default=None, help="default 290 (tiny: 12)")
   ap.add_argument("--action-len", type=int, default=None, help="default 56 (tiny: 14)")
   ap.add_argument("--steps", type=int, default=12)
   ap.add_argument("--num-classes", type=int, default=256)
-  ap.add_argument("--repeats", type=int, default=None, help="timed runs (default 10, tiny 3)")
-  ap.add_argument("--warmup", type=int, default=2)
-  ap.add_argument("--hbm-bandwidth", type=float, default=None,
-                  help="bytes/s for the floor (default by device: H100 SXM 3.35e12, H200 4.8e12)")
-  ap.add_argument("--peak-flops", type=float, default=None,
-                  help="dense bf16 FLOP/s for the roofline floor (default by device: H100/H200 989e12)")
   ap.add_argument("--layouts", default="separate",
                   help="comma list of param layouts: separate (HF-like q/k/v, gate/up) and/or "
                        "fused (one QKV and one gate/up matmul per layer)")
   ap.add_argument("--append", action="store_true",
                   help="keep the results already in --out (same device kind and shapes) and add "
                        "these; lets a long sweep run as several shorter commands")
-  ap.add_argument("--compile-cache", default=None, help="jax persistent compilation cache dir")
   args = ap.parse_args(argv)
-
-  if args.compile_cache:
-    jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+  if not args.out:
+    ap.error("--out is required")
+  bench.apply_common_args(args, tiny_warmup=2)
   if args.tiny:
     cfg = llama_lib.LlamaConfig.tiny(param_dtype=jnp.bfloat16, dtype=jnp.bfloat16, vocab_size=512)
   else:
@@ -241,7 +181,7 @@ def main(argv=None):
   batches = [int(x) for x in (args.batch_sizes or ("2" if args.tiny else "1,8,32")).split(",")]
   p = args.prefix_len or (12 if args.tiny else 290)
   l = args.action_len or (14 if args.tiny else 56)
-  repeats = args.repeats or (3 if args.tiny else 10)
+  repeats = args.repeats
   variants = [v.strip() for v in args.variants.split(",") if v.strip()]
   for v in variants:
     if v not in VARIANTS:
@@ -251,17 +191,11 @@ def main(argv=None):
     if x not in LAYOUTS:
       raise SystemExit(f"--layouts: {x!r} is not one of {LAYOUTS}")
 
-  dev = jax.devices()[0]
-  kind = getattr(dev, "device_kind", str(dev))
-  spec = next((s for key, s in _DEVICE_SPECS.items() if key.lower() in kind.lower()), (None, None))
-  bw = args.hbm_bandwidth or spec[0]
-  peak = args.peak_flops or spec[1]
+  info = hardware.device_info()
+  bw, peak = hardware.device_specs(info["device_kind"], args.hbm_bandwidth, args.peak_flops)
 
   report = dict(
-      benchmark="decode_latency", device=str(dev), device_kind=kind, platform=dev.platform,
-      num_devices=jax.device_count(), jax_version=jax.__version__,
-      jaxlib_version=_jaxlib_version(), python=platform.python_version(),
-      decoder="ddvla_jax.decoding" if decoding else "fallback", model=cfg.to_dict(),
+      benchmark="decode_latency", **info, decoder="ddvla_jax.decoding", model=cfg.to_dict(),
       tiny=args.tiny, prefix_len=p, action_len=l, steps=args.steps,
       num_classes=args.num_classes, repeats=repeats, warmup=args.warmup, hbm_bandwidth=bw,
       peak_flops=peak, layouts={}, results=[])
@@ -283,14 +217,11 @@ def main(argv=None):
     params, head = init_params(lcfg, args.num_classes)
     jax.block_until_ready((params, head))
     init_s = time.perf_counter() - t0
-    param_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(params))
-    embed = params["params"]["embed_tokens"]["embedding"]
+    param_bytes = tree_bytes(params)
     # Bytes a pass reads: every weight except the embedding table (only rows are gathered)
     # and the LM head (unused: the K-way action head replaces it), plus the action head.
-    lm_head = params["params"].get("lm_head", {}).get("kernel")
-    read_bytes = (param_bytes - embed.size * embed.dtype.itemsize -
-                  (0 if lm_head is None else lm_head.size * lm_head.dtype.itemsize) +
-                  head.size * head.dtype.itemsize)
+    read_bytes = (param_bytes - tree_bytes(params["params"]["embed_tokens"])
+                  - tree_bytes(params["params"].get("lm_head", {})) + tree_bytes(head))
     n_matmul_params = read_bytes // jnp.dtype(cfg.param_dtype).itemsize
     attn_width = cfg.num_heads * cfg.head_dim
     report["layouts"][layout] = dict(param_bytes=int(param_bytes),
@@ -305,14 +236,8 @@ def main(argv=None):
         t0 = time.perf_counter()
         compiled = jax.jit(fn).lower(params, head, prefix_ids, rng).compile()
         compile_s = time.perf_counter() - t0
-        for _ in range(args.warmup):
-          jax.block_until_ready(compiled(params, head, prefix_ids, rng))
-        times = []
-        for _ in range(repeats):
-          t0 = time.perf_counter()
-          out = compiled(params, head, prefix_ids, rng)
-          jax.block_until_ready(out)
-          times.append((time.perf_counter() - t0) * 1e3)
+        times, out = bench.time_calls(compiled, params, head, prefix_ids, rng, repeats=repeats,
+                                      warmup=args.warmup)
         tokens = np.asarray(out)
         assert tokens.shape == (b, l) and (tokens >= 0).all() and \
             (tokens < args.num_classes).all(), v
@@ -323,30 +248,22 @@ def main(argv=None):
                  for sq, skv in shapes]
         floor_w = passes * read_bytes / bw * 1e3 if bw else None
         floor_r = sum(max(read_bytes / bw, f / peak) for f in flops) * 1e3 if bw and peak else None
-        med = statistics.median(times)
-        row = dict(variant=v, layout=layout, batch=b, passes=passes, ms_median=round(med, 3),
-                   ms_per_sample=round(med / b, 3), ms_min=round(min(times), 3),
-                   ms_max=round(max(times), 3), runs=len(times), compile_s=round(compile_s, 2),
+        st = bench.summarize_ms(times)
+        row = dict(variant=v, layout=layout, batch=b, passes=passes, ms_median=st["ms_median"],
+                   ms_per_sample=round(float(np.median(times)) / b, 3), ms_min=st["ms_min"],
+                   ms_max=st["ms_max"], runs=st["runs"], compile_s=round(compile_s, 2),
                    weight_read_floor_ms=None if floor_w is None else round(floor_w, 3),
                    roofline_floor_ms=None if floor_r is None else round(floor_r, 3),
                    tflops=round(float(sum(flops)) / 1e12, 3))
         report["results"] = [r for r in report["results"] if
                              (r["variant"], r["layout"], r["batch"]) != (v, layout, b)] + [row]
         print(json.dumps(row), flush=True)
-        _write(args, report)
+        bench.write_report(report, args.out, args.md, markdown_table(report))
         del compiled
     del params, head
-  _write(args, report)
+  bench.write_report(report, args.out, args.md, markdown_table(report))
   print(markdown_table(report))
   return report
-
-
-def _jaxlib_version():
-  try:
-    import jaxlib
-    return jaxlib.__version__
-  except Exception:  # noqa: BLE001
-    return None
 
 
 def markdown_table(report) -> str:
@@ -372,15 +289,6 @@ def markdown_table(report) -> str:
 
 def _f(x):
   return "-" if x is None else f"{x:.1f}"
-
-
-def _write(args, report):
-  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-  with open(args.out, "w") as f:
-    json.dump(report, f, indent=1)
-  if args.md:
-    with open(args.md, "w") as f:
-      f.write(markdown_table(report) + "\n")
 
 
 if __name__ == "__main__":

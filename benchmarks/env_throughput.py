@@ -22,11 +22,13 @@ import argparse
 import inspect
 import json
 import os
-import platform
 import statistics
 import sys
 import time
 import traceback
+
+from ddvla_jax import benchmarking as bench
+from ddvla_jax import hardware
 
 ANCHOR = {
     "name": "MuJoCo Playground PandaPickCube + Madrona batch renderer",
@@ -72,17 +74,12 @@ def _time(fn, repeats):
   t0 = time.perf_counter()
   jax.block_until_ready(fn())
   first = time.perf_counter() - t0
-  ts = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    ts.append(time.perf_counter() - t0)
-  return first, statistics.median(ts)
+  times_ms, _ = bench.time_calls(fn, repeats=repeats, warmup=0)
+  return first, statistics.median(times_ms) / 1e3
 
 
 def _error(e):
-  msg = f"{type(e).__name__}: {e}"
-  return msg if len(msg) < 600 else msg[:600] + "..."
+  return bench.error_text(e, limit=600)
 
 
 # --- env --------------------------------------------------------------------
@@ -253,7 +250,6 @@ def _mjx_ray_baseline(m, datas, cam, args):
   """mjx.ray over every pixel of one camera vs Renderer.segment, same states and size."""
   import jax
   import jax.numpy as jnp
-  import mujoco
   import numpy as np
   from mujoco import mjx
   from ddvla_jax.envs.render import Renderer
@@ -318,19 +314,17 @@ def _table(result):
 
 def main(argv=None):
   args = parse_args(argv)
-  import jax
   import mujoco
-  import ddvla_jax  # noqa: F401  (XLA flag fix-ups)
-  dev = jax.devices()[0]
+  info = hardware.device_info()
   result = {
       "benchmark": "env_throughput",
-      "device": getattr(dev, "device_kind", str(dev)),
-      "platform": dev.platform,
-      "num_devices": jax.device_count(),
-      "jax": jax.__version__,
+      "device": info["device_kind"],
+      "platform": info["platform"],
+      "num_devices": info["num_devices"],
+      "jax": info["jax_version"],
       "mujoco": mujoco.__version__,
-      "python": platform.python_version(),
-      "host": platform.node(),
+      "python": info["python"],
+      "host": info["hostname"],
       "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
       "args": vars(args),
       "anchor": ANCHOR,
@@ -344,9 +338,7 @@ def main(argv=None):
     tag = "".join(c if c.isalnum() else "_" for c in result["device"].lower()).strip("_")
     out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                        f"env_throughput_{tag}{'_tiny' if args.tiny else ''}.json")
-  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-  with open(out, "w") as f:
-    json.dump(result, f, indent=1)
+  bench.write_report(result, out)
   print(_table(result))
   print(f"wrote {out}")
   return result

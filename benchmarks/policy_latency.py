@@ -16,7 +16,7 @@ Variants:
   ar         left-to-right AR over L tokens with the KV cache (1 + L passes)
 
 Weights are random (N(0, 0.02), norm gains 1, biases 0), drawn directly on
-the device in bf16 by one jitted function (`common.random_params`;
+the device in bf16 by one jitted function (`random_weights.random_params`;
 param_dtype = dtype = bfloat16, a 7B tree is ~15 GB of HBM, never fp32 on the
 host). The param tree does not depend on the number of views, so one tree
 serves V = 1 and 2. Timing: compile (several variants concurrently,
@@ -40,20 +40,16 @@ measured.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from benchmarks import common  # noqa: E402  (puts the repo root on sys.path, imports ddvla_jax)
-
-import flax.linen as nn  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ddvla_jax import decoding, policy  # noqa: E402
-from ddvla_jax.models import vla as vla_lib  # noqa: E402
+from ddvla_jax import benchmarking as bench
+from ddvla_jax import decoding, flops, hardware, policy
+from ddvla_jax.models import vla as vla_lib
+from ddvla_jax.weights import random as random_weights
 
 VARIANTS = ("dd_cache", "dd_full", "parallel", "ar")
 DESCRIPTIONS = {
@@ -88,20 +84,20 @@ def model_config(*, tiny: bool, num_views: int, prompt_len: int, horizon: int = 
 
 
 def init_params(cfg: vla_lib.VLAConfig, seed: int = 0, host: bool | None = None):
-  """Random params of `cfg` in its param dtype (bf16), on the default device (`common.random_params`)."""
+  """Random params of `cfg` in its param dtype (bf16), on the default device (`random_weights.random_params`)."""
   abstract = jax.eval_shape(lambda r: nn.unbox(vla_lib.init_params(cfg, r)), jax.random.key(seed))
-  return common.random_params(abstract, seed, host=host)
+  return random_weights.random_params(abstract, seed, host=host)
 
 
 def param_bytes_by_part(params) -> dict:
   """Bytes of the param tree split into what a pass reads (see the module docstring)."""
   llm = dict(params["llm"])
-  table = common.tree_bytes(llm.pop("embed_tokens", {}))
-  lm_head = common.tree_bytes(llm.pop("lm_head", {}))
-  vision = sum(common.tree_bytes(v) for k, v in params.items()
+  table = random_weights.tree_bytes(llm.pop("embed_tokens", {}))
+  lm_head = random_weights.tree_bytes(llm.pop("lm_head", {}))
+  vision = sum(random_weights.tree_bytes(v) for k, v in params.items()
                if k.startswith("tower_") or k in ("projector", "proprio_in", "proprio_out", "film_proj"))
-  per_pass = common.tree_bytes(llm) + common.tree_bytes(params.get("action_head", {}))
-  return dict(total=common.tree_bytes(params), vision_once=int(vision), llm_per_pass=int(per_pass),
+  per_pass = random_weights.tree_bytes(llm) + random_weights.tree_bytes(params.get("action_head", {}))
+  return dict(total=random_weights.tree_bytes(params), vision_once=int(vision), llm_per_pass=int(per_pass),
               embedding_table=int(table), unused_lm_head=int(lm_head))
 
 
@@ -127,8 +123,8 @@ def floors(variant: str, cfg: vla_lib.VLAConfig, batch: int, steps: int, part_by
            bandwidth: float | None, peak: float | None) -> dict:
   """Weight-read and roofline floors (ms) and model FLOPs of one chunk (towers counted once)."""
   passes = llm_passes(variant, cfg, steps)
-  vis_flops = common.vla_vision_flops(cfg, batch)
-  pass_flops = [common.llama_forward_flops(cfg.llm, batch, q, kv) + common.vla_head_flops(cfg, batch * h)
+  vis_flops = flops.vla_vision_flops(cfg, batch)
+  pass_flops = [flops.llama_forward_flops(cfg.llm, batch, q, kv) + flops.vla_head_flops(cfg, batch * h)
                 for q, kv, h in passes]
   total_flops = vis_flops + sum(pass_flops)
   out = dict(llm_passes=len(passes), model_gflops=round(total_flops / 1e9, 3),
@@ -178,7 +174,7 @@ def markdown(report: dict) -> str:
           f"(jax {report['jax_version']}, {report['date']}). {report['model_name']} shapes, random bf16 weights "
           f"({report['param_bytes']['total'] / 1e9:.3g} GB); {s['image_size']}px, proprio, {s['prompt_len']} prompt "
           f"tokens, L={s['action_len']} action tokens, K={s['num_bins']}; median / p90 of {report['repeats']} runs. "
-          f"Floors at {common.sci(report['hbm_bandwidth'])} B/s and {common.sci(report['peak_flops'])} FLOP/s. "
+          f"Floors at {bench.sci(report['hbm_bandwidth'])} B/s and {bench.sci(report['peak_flops'])} FLOP/s. "
           "Paper: 1x H800, 2 views.")
   rows = []
   for r in report["results"]:
@@ -188,7 +184,7 @@ def markdown(report: dict) -> str:
     rows.append([DESCRIPTIONS[r["variant"]].format(T=report["steps"]), r["views"], r["batch"], r["llm_passes"],
                  r["ms_median"], r["ms_p90"], r["ms_per_sample"], r["weight_read_floor_ms"],
                  r["roofline_floor_ms"], r["paper_ms"]])
-  table = common.markdown_table(
+  table = bench.markdown_table(
       ["variant", "views", "B", "LLM passes", "ms median", "ms p90", "ms / sample", "weight-read floor ms",
        "roofline floor ms", "paper ms (H800)"], rows)
   return head + "\n\n" + table
@@ -196,7 +192,7 @@ def markdown(report: dict) -> str:
 
 def parse_args(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  common.add_common_args(ap)
+  bench.add_common_args(ap)
   ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {VARIANTS}")
   ap.add_argument("--views", default=None, help="comma list of view counts, run in this order (default 2,1; tiny 2)")
   ap.add_argument("--batches", default=None, help="comma list of batch sizes (default 1,8; tiny 2)")
@@ -208,39 +204,39 @@ def parse_args(argv=None):
                   help="jax.nn.dot_product_attention implementation of the towers (default: jax's choice)")
   ap.add_argument("--seed", type=int, default=0)
   args = ap.parse_args(argv)
-  args.variants = common.parse_list(args.variants, str, "variants")
+  args.variants = bench.parse_list(args.variants, str, "variants")
   for v in args.variants:
     if v not in VARIANTS:
       ap.error(f"--variants: {v!r} is not one of {VARIANTS}")
-  args.views = common.parse_list(args.views or ("2" if args.tiny else "2,1"), int, "views")
-  args.batches = common.parse_list(args.batches or ("2" if args.tiny else "1,8"), int, "batches")
+  args.views = bench.parse_list(args.views or ("2" if args.tiny else "2,1"), int, "views")
+  args.batches = bench.parse_list(args.batches or ("2" if args.tiny else "1,8"), int, "batches")
   for name in ("views", "batches"):
     if not getattr(args, name) or min(getattr(args, name)) < 1:
       ap.error(f"--{name} must list positive ints; got {getattr(args, name)}")
   if args.steps < 1:
     ap.error(f"--steps must be >= 1; got {args.steps}")
-  common.apply_common_args(args)
+  bench.apply_common_args(args)
   return args
 
 
 def main(argv=None) -> dict:
   args = parse_args(argv)
-  info = common.device_info()
-  bandwidth, peak = common.device_specs(info["device_kind"], args.hbm_bandwidth, args.peak_flops)
+  info = hardware.device_info()
+  bandwidth, peak = hardware.device_specs(info["device_kind"], args.hbm_bandwidth, args.peak_flops)
   cfgs = {v: model_config(tiny=args.tiny, num_views=v, prompt_len=args.prompt_len, scan_layers=args.scan_layers,
                           vit_attention=args.vit_attention) for v in args.views}
   cfg0 = cfgs[args.views[0]]
-  common.log(f"{info['device_kind']} x{info['num_devices']}: init {'tiny' if args.tiny else 'openvla_7b'} params "
+  bench.log(f"{info['device_kind']} x{info['num_devices']}: init {'tiny' if args.tiny else 'openvla_7b'} params "
              "(bf16, on device)")
   params = init_params(cfg0, args.seed)
   part_bytes = param_bytes_by_part(params)
-  common.log(f"params: {vla_lib.param_count(params) / 1e9:.3f} B, {part_bytes['total'] / 1e9:.2f} GB")
+  bench.log(f"params: {vla_lib.param_count(params) / 1e9:.3f} B, {part_bytes['total'] / 1e9:.2f} GB")
 
   report = dict(
       benchmark="policy_latency", **info, hbm_bandwidth=bandwidth, peak_flops=peak, tiny=args.tiny,
       model_name="tiny" if args.tiny else "openvla_7b", param_count=vla_lib.param_count(params),
       param_bytes=part_bytes, steps=args.steps, repeats=args.repeats, warmup=args.warmup,
-      compile_threads=args.compile_threads, compiler_options=common.smoke_compiler_options(args.tiny),
+      compile_threads=args.compile_threads, compiler_options=bench.smoke_compiler_options(args.tiny),
       scan_layers=args.scan_layers, vit_attention=args.vit_attention,
       shapes=dict(image_size=cfg0.image_size, num_patches_per_view=cfg0.num_patches, prompt_len=args.prompt_len,
                   proprio_dim=cfg0.proprio_dim, horizon=cfg0.horizon, action_dim=cfg0.action_dim,
@@ -256,30 +252,30 @@ def main(argv=None) -> dict:
     for b in args.batches:
       for variant in args.variants:
         jobs[(variant, b)] = (make_policy_fn(cfg, variant, args.steps), (params,) + inputs[b] + (rng,))
-    common.log(f"views={views}: compiling {len(jobs)} variants ({args.compile_threads} threads)")
-    compiled = common.compile_all(jobs, threads=args.compile_threads, log=common.log,
-                                  compiler_options=common.smoke_compiler_options(args.tiny))
+    bench.log(f"views={views}: compiling {len(jobs)} variants ({args.compile_threads} threads)")
+    compiled = bench.compile_all(jobs, threads=args.compile_threads, log=bench.log,
+                                  compiler_options=bench.smoke_compiler_options(args.tiny))
     for (variant, b), (exe, compile_s, err) in compiled.items():
       row = dict(variant=variant, views=views, batch=b, prefix_len=cfg.prefix_len, compile_s=round(compile_s, 2))
       row.update(floors(variant, cfg, b, args.steps, part_bytes, bandwidth, peak))
       row["paper_ms"] = PAPER_MS[variant]
       if err is None:
         try:
-          times, tokens = common.time_calls(exe, params, *inputs[b], rng, repeats=args.repeats, warmup=args.warmup)
+          times, tokens = bench.time_calls(exe, params, *inputs[b], rng, repeats=args.repeats, warmup=args.warmup)
           tokens = np.asarray(tokens)
           if tokens.shape != (b, cfg.action_len) or tokens.min() < 0 or tokens.max() >= cfg.num_bins:
             raise AssertionError(f"tokens of shape {tokens.shape} range [{tokens.min()}, {tokens.max()}]; "
                                  f"expected ({b}, {cfg.action_len}) in [0, {cfg.num_bins})")
-          stats = common.summarize_ms(times)
+          stats = bench.summarize_ms(times)
           row.update(stats, ms_per_sample=round(stats["ms_median"] / b, 3), hz=round(1e3 / stats["ms_median"], 2))
         except Exception as e:  # noqa: BLE001  (e.g. OOM at a large batch: keep the other rows)
           err = e
       if err is not None:
-        row["error"] = common.error_text(err)
+        row["error"] = bench.error_text(err)
       report["results"].append(row)
       compiled[(variant, b)] = None  # free the executable
-      common.log(" ".join(f"{k}={v}" for k, v in row.items()))
-      common.write_report(report, args.out, args.md, markdown(report))
+      bench.log(" ".join(f"{k}={v}" for k, v in row.items()))
+      bench.write_report(report, args.out, args.md, markdown(report))
   print(markdown(report))
   return report
 

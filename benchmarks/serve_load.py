@@ -39,14 +39,14 @@ import time
 import urllib.request
 from typing import Dict, List
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np
 
-from benchmarks import common  # noqa: E402
+from ddvla_jax import benchmarking as bench
+from ddvla_jax import hardware
+from ddvla_jax.serving import wire
+from ddvla_jax.serving.demo import INSTRUCTIONS, write_random_workdir
 
-import numpy as np  # noqa: E402
-
-from ddvla_jax.serving import wire  # noqa: E402
-from ddvla_jax.serving.demo import INSTRUCTIONS, write_random_workdir  # noqa: E402
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the server runs from the checkout
 
 
 class PlainClient:  # what benchmarks use when openpi-client is not installed
@@ -260,8 +260,8 @@ def main(argv=None) -> int:
   env = dict(os.environ, PYTHONUNBUFFERED="1")
   proc = subprocess.Popen([sys.executable, "-m", "ddvla_jax.serve", f"--workdir={workdir}", "--port=0",
                            f"--buckets={args.buckets}", f"--max_wait_ms={args.max_wait_ms}", "--log_level=WARNING"],
-                          cwd=common.REPO_ROOT, env=env, stdout=subprocess.PIPE, text=True)
-  report = {"benchmark": "serve_load", "machine": dict(machine(), note=args.machine_note), **common.device_info(),
+                          cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, text=True)
+  report = {"benchmark": "serve_load", "machine": dict(machine(), note=args.machine_note), **hardware.device_info(),
             "preset": args.preset, "workdir": args.workdir or f"random {args.preset} params",
             "shapes": {"views": cfg.num_views, "image_size": size, "horizon": cfg.horizon,
                        "action_dim": cfg.action_dim},
@@ -282,7 +282,7 @@ def main(argv=None) -> int:
     report["client"] = client_kind()
     report["server_rss_mb_after_compile"] = rss_mb(proc.pid)
     report["in_process_policy_infer_b1"] = in_process_latency(workdir, size, args.infer_repeats)
-    common.write_report(report, args.out)
+    bench.write_report(report, args.out)
     for n in (int(s) for s in args.clients.split(",")):
       if time.monotonic() - t_start > args.max_s:
         report["cut_short"] = f"--max_s {args.max_s} reached before {n} clients"
@@ -291,14 +291,14 @@ def main(argv=None) -> int:
       lv = report["levels"][-1]
       print(f"{n} clients: p50 {lv['p50_ms']:.1f} ms p99 {lv['p99_ms']:.1f} ms {lv['requests_per_s']:.1f} req/s "
             f"batches {lv['batch_size_histogram']}", flush=True)
-      common.write_report(report, args.out)
+      bench.write_report(report, args.out)
     if args.soak_s > 0:
       report["soak"] = soak(port, proc.pid, args.soak_s, args.soak_rps, args.soak_clients, size, args.rss_every_s)
       print(f"soak: rss {report['soak']['rss_start_mb']:.0f} -> {report['soak']['rss_end_mb']:.0f} MB over "
             f"{report['soak']['requests']} requests", flush=True)
     report["server_rss_mb_end"] = rss_mb(proc.pid)
     report["total_s"] = time.monotonic() - t_start
-    common.write_report(report, args.out)
+    bench.write_report(report, args.out)
   finally:
     if proc.poll() is None:
       proc.send_signal(signal.SIGTERM)

@@ -1,22 +1,38 @@
-"""Benchmark scripts: --tiny CPU runs write complete reports; the shared helpers are right.
+"""Benchmark scripts: --tiny CPU runs write complete reports; the library helpers they use are right.
 
 No timing assertions: the numbers only have to be finite and positive, and the
-analytic FLOP counts have to agree with XLA's own count.
+analytic FLOP counts have to agree with XLA's own count. The helpers are
+library code (`ddvla_jax.benchmarking`, `flops`, `hardware`, `weights.random`);
+the scripts are loaded from their files, as `python benchmarks/x.py` runs them.
 """
+import importlib.util
 import json
 import math
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from ddvla_jax import benchmarking as bench
+from ddvla_jax import flops, hardware
+from ddvla_jax.models import llama as llama_lib
+from ddvla_jax.weights import random as random_weights
 
-from benchmarks import common, policy_latency, train_throughput  # noqa: E402
-from ddvla_jax.models import llama as llama_lib  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _script(name):
+  """benchmarks/<name>.py as a module (the scripts are not a package)."""
+  spec = importlib.util.spec_from_file_location(f"benchmark_{name}", os.path.join(ROOT, "benchmarks", f"{name}.py"))
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
+policy_latency = _script("policy_latency")
+train_throughput = _script("train_throughput")
 
 
 def _positive(x):
@@ -102,10 +118,10 @@ def test_llama_flops_match_xla_count():
   mask = jnp.ones((1, s, s), bool)
   params = jax.eval_shape(lambda: model.init(jax.random.key(0), ids, positions=pos, attn_mask=mask))
   fwd = jax.jit(lambda p, x: model.apply(p, x, positions=pos, attn_mask=mask, return_logits=False)[0])
-  xla = common.compiled_flops(fwd.lower(params, ids).compile())
+  xla = flops.compiled_flops(fwd.lower(params, ids).compile())
   if xla is None:
     pytest.skip("backend has no cost analysis")
-  analytic = common.llama_forward_flops(cfg, b, s)
+  analytic = flops.llama_forward_flops(cfg, b, s)
   assert 1.0 <= xla / analytic < 1.15, (xla, analytic)
 
 
@@ -115,52 +131,52 @@ def test_random_params(host):
                         "bias": jax.ShapeDtypeStruct((32,), jnp.float32)},
               "layers": [{"w": jax.ShapeDtypeStruct((64, 32), jnp.bfloat16)} for _ in range(3)],
               "norm": {"scale": jax.ShapeDtypeStruct((32,), jnp.float32)}}
-  p = common.random_params(abstract, seed=3, std=0.5, host=host)
+  p = random_weights.random_params(abstract, seed=3, std=0.5, host=host)
   assert jax.tree.map(lambda x: (x.shape, x.dtype), p) == jax.tree.map(lambda x: (x.shape, x.dtype), abstract)
   assert np.all(np.asarray(p["norm"]["scale"]) == 1) and np.all(np.asarray(p["dense"]["bias"]) == 0)
   w = np.asarray(p["dense"]["kernel"], np.float32)
   assert 0.4 < w.std() < 0.6 and abs(w.mean()) < 0.05
   # Same-shape leaves (drawn together on the device) still get different values.
   assert not np.array_equal(np.asarray(p["layers"][0]["w"]), np.asarray(p["layers"][1]["w"]))
-  again = common.random_params(abstract, seed=3, std=0.5, host=host)
+  again = random_weights.random_params(abstract, seed=3, std=0.5, host=host)
   assert np.array_equal(np.asarray(again["dense"]["kernel"]), np.asarray(p["dense"]["kernel"]))
   # out_shardings: one sharding for every leaf, or a tree of them; a tree of the wrong size is refused.
   sh = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  placed = common.random_params(abstract, seed=3, std=0.5, host=host, out_shardings=sh)
+  placed = random_weights.random_params(abstract, seed=3, std=0.5, host=host, out_shardings=sh)
   assert np.array_equal(np.asarray(placed["dense"]["kernel"]), np.asarray(p["dense"]["kernel"]))
   tree_sh = jax.tree.map(lambda _: sh, abstract)
   assert all(x.sharding == sh for x in jax.tree.leaves(
-      common.random_params(abstract, seed=3, host=host, out_shardings=tree_sh)))
+      random_weights.random_params(abstract, seed=3, host=host, out_shardings=tree_sh)))
   if not host:
     with pytest.raises(ValueError, match="out_shardings has 1 leaves"):
-      common.random_params(abstract, seed=3, host=host, out_shardings={"dense": sh})
+      random_weights.random_params(abstract, seed=3, host=host, out_shardings={"dense": sh})
 
 
 def test_device_specs_and_overrides():
-  assert common.device_specs("NVIDIA H100 80GB HBM3") == (3.35e12, 989e12)
-  assert common.device_specs("NVIDIA H200") == (4.8e12, 989e12)
-  assert common.device_specs("NVIDIA H100 80GB HBM3", hbm_bandwidth=1.0, peak_flops=2.0) == (1.0, 2.0)
-  assert common.device_specs("cpu") == (None, None)
+  assert hardware.device_specs("NVIDIA H100 80GB HBM3") == (3.35e12, 989e12)
+  assert hardware.device_specs("NVIDIA H200") == (4.8e12, 989e12)
+  assert hardware.device_specs("NVIDIA H100 80GB HBM3", hbm_bandwidth=1.0, peak_flops=2.0) == (1.0, 2.0)
+  assert hardware.device_specs("cpu") == (None, None)
 
 
 def test_timing_helpers():
-  s = common.summarize_ms([5.0, 1.0, 2.0, 3.0, 4.0])
+  s = bench.summarize_ms([5.0, 1.0, 2.0, 3.0, 4.0])
   assert s["ms_median"] == 3.0 and s["ms_min"] == 1.0 and s["ms_max"] == 5.0 and s["runs"] == 5
   assert 3.0 < s["ms_p90"] <= 5.0
   step = jax.jit(lambda x: x + 1)
-  per_step, carry = common.time_windows(step, jnp.zeros(()), steps=7, windows=3, warmup=2)
+  per_step, carry = bench.time_windows(step, jnp.zeros(()), steps=7, windows=3, warmup=2)
   assert len(per_step) == 3 and all(_positive(t) for t in per_step)
   assert int(carry) == 9  # warm-up steps advance the carry too
-  times, out = common.time_calls(step, jnp.ones(()), repeats=4, warmup=1)
+  times, out = bench.time_calls(step, jnp.ones(()), repeats=4, warmup=1)
   assert len(times) == 4 and int(out) == 2
   with pytest.raises(ValueError, match="repeats"):
-    common.time_calls(step, jnp.ones(()), repeats=0)
+    bench.time_calls(step, jnp.ones(()), repeats=0)
 
 
 def test_compile_all_reports_failures():
   good = jax.jit(lambda x: x * 2)
   bad = jax.jit(lambda x: x @ x)  # rank-1 @ rank-1 of mismatched length fails at trace time
-  res = common.compile_all({"good": (good, (jnp.ones(3),)), "bad": (bad, (jnp.ones((2, 3)),))}, threads=2,
+  res = bench.compile_all({"good": (good, (jnp.ones(3),)), "bad": (bad, (jnp.ones((2, 3)),))}, threads=2,
                            log=lambda m: None)
   assert res["good"][0] is not None and res["good"][2] is None
   assert res["bad"][0] is None and isinstance(res["bad"][2], Exception)
@@ -176,7 +192,7 @@ def test_full_size_policy_variants_trace_at_openvla_7b_shapes():
   for views in (1, 2):
     cfg = policy_latency.model_config(tiny=False, num_views=views, prompt_len=20)
     abstract = jax.eval_shape(lambda r: nn.unbox(vla_lib.init_params(cfg, r)), jax.random.key(0))
-    assert 7.4e9 < common.tree_size(abstract) < 7.7e9 and all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(abstract))
+    assert 7.4e9 < random_weights.tree_size(abstract) < 7.7e9 and all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(abstract))
     inputs = jax.eval_shape(lambda: policy_latency.random_inputs(cfg, 8))
     assert cfg.prefix_len == 1 + 256 * views + 1 + 20 and cfg.action_len == 56
     for variant in policy_latency.VARIANTS:
@@ -193,11 +209,11 @@ def test_full_size_train_step_traces_and_flops_are_close_to_6nd(name):
   from ddvla_jax.tokenizer import ActionTokenizer
   cfg = train_throughput.model_config(name)
   abstract = jax.eval_shape(lambda r: nn.unbox(vla_lib.init_params(cfg, r)), jax.random.key(0))
-  n = common.tree_size(abstract)
+  n = random_weights.tree_size(abstract)
   # Model FLOPs sit a little under 6 N S (embeddings, the unused LM head and the action head
   # on L tokens only are not matmuls over the whole sequence) and above 6 N_llm S.
   flops = train_throughput.model_flops_per_sample(cfg)
-  assert 6 * common.tree_size(abstract["llm"]) * cfg.seq_len * 0.8 < flops < 6 * n * cfg.seq_len
+  assert 6 * random_weights.tree_size(abstract["llm"]) * cfg.seq_len * 0.8 < flops < 6 * n * cfg.seq_len
   tx = ts.make_optimizer(ts.OptimizerConfig())
   state = jax.eval_shape(lambda p: ts.TrainState.create(p, tx), abstract)
   batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), train_throughput.random_batch(cfg, 2))
@@ -214,10 +230,9 @@ def test_decode_latency_tiny_report(tmp_path):
   import subprocess
   import sys
   out = tmp_path / "decode.json"
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   env.pop("XLA_FLAGS", None)
-  subprocess.run([sys.executable, os.path.join(root, "benchmarks", "decode_latency.py"), "--tiny", "--out", str(out),
+  subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "decode_latency.py"), "--tiny", "--out", str(out),
                   "--md", str(tmp_path / "decode.md")], check=True, env=env, capture_output=True, timeout=600)
   report = json.loads(out.read_text())
   rows = report["results"] if isinstance(report, dict) and "results" in report else report
@@ -231,7 +246,7 @@ def test_decode_latency_tiny_report(tmp_path):
 @pytest.mark.slow
 def test_env_throughput_tiny_report(tmp_path):
   """--tiny: one rendered MJX env compile (~1 min on CPU) and the renderer microbenchmark."""
-  from benchmarks import env_throughput
+  env_throughput = _script("env_throughput")
   out = tmp_path / "e.json"
   r = env_throughput.main(["--tiny", "--out", str(out)])
   saved = json.loads(out.read_text())
@@ -251,10 +266,9 @@ def _gpu_suite(part, tmp_path):
   log = tmp_path / "calls.txt"
   (shim / "python3").write_text(f'#!/bin/sh\necho "$*" >> {log}\n')
   (shim / "python3").chmod(0o755)
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"))
   # cwd = tmp_path: there is no .whl/ there, so the script installs nothing.
-  r = subprocess.run(["bash", os.path.join(root, "benchmarks", "gpu_suite.sh"), part], cwd=tmp_path, env=env,
+  r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_suite.sh"), part], cwd=tmp_path, env=env,
                      capture_output=True, text=True, timeout=60)
   calls = log.read_text().splitlines() if log.exists() else []
   return r, calls
@@ -278,3 +292,14 @@ def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
   r, calls = _gpu_suite("env", tmp_path)
   assert [c.split()[0] for c in calls] == ["benchmarks/env_throughput.py"] * 3
   assert "--env-render on" in calls[0] and "--env-render off" in calls[1] and "--mode render" in calls[2]
+
+
+def test_scripts_use_the_installed_library_not_sys_path():
+  """Scripts run as `python benchmarks/x.py` import ddvla_jax as installed; none edits sys.path or
+  keeps its own device table or report writer (train_throughput.py is being moved off common.py)."""
+  for name in sorted(os.listdir(os.path.join(ROOT, "benchmarks"))):
+    if not name.endswith(".py") or name in ("train_throughput.py", "common.py"):
+      continue
+    text = open(os.path.join(ROOT, "benchmarks", name)).read()
+    assert "sys.path" not in text and "from benchmarks" not in text, name
+    assert "DEVICE_SPECS" not in text and "json.dump(" not in text, name  # hardware.py / bench.write_report

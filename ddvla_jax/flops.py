@@ -1,0 +1,84 @@
+"""Model FLOPs: analytic counts for Llama / ViT / VLA passes, and XLA's count of a compiled program.
+
+Used by the benchmarks' MFU and roofline numbers and by the tests that check
+the formulas against `compiled_flops`.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Optional
+
+
+def compiled_flops(compiled: Any) -> Optional[float]:
+  """XLA's FLOP count of a compiled executable (per device for SPMD programs), or None."""
+  try:
+    cost = compiled.cost_analysis()
+  except Exception:  # noqa: BLE001  (not every backend implements it)
+    return None
+  if isinstance(cost, (list, tuple)):
+    cost = cost[0] if cost else None
+  if not cost or "flops" not in cost:
+    return None
+  flops = float(cost["flops"])
+  return flops if flops > 0 and math.isfinite(flops) else None
+
+
+# # Model FLOPs count only matrix multiplies, 2 FLOPs per multiply-add:
+#   dense layers     2 * (params in matmuls) * tokens               (forward)
+#   attention        4 * q_len * kv_len * (heads * head_dim)        (forward, per layer: QK^T and PV)
+#   training         3 x forward (the backward costs two forwards: grads of inputs and of weights),
+#                    i.e. 6 * N * tokens + 12 * layers * seq^2 * width per sample.
+# Masked attention is counted in full (the kernels compute every score); rematerialization is
+# NOT counted (model FLOPs, not hardware FLOPs), embedding gathers and elementwise ops are free.
+# Configs are duck-typed: a Llama config needs hidden_size, intermediate_size, num_layers,
+# num_heads, num_kv_heads, head_dim; a ViT config hidden_size, intermediate_size, num_heads,
+# patch_size, num_patches, num_prefix_tokens and num_blocks (blocks actually run).
+
+def llama_layer_matmul_params(llm) -> int:
+  """Params in the matmuls of one Llama block (q, k, v, o projections and the SwiGLU MLP)."""
+  d, dh = llm.hidden_size, llm.head_dim
+  return d * (llm.num_heads + 2 * llm.num_kv_heads) * dh + llm.num_heads * dh * d + 3 * d * llm.intermediate_size
+
+
+def llama_forward_flops(llm, batch: int, q_len: int, kv_len: Optional[int] = None) -> float:
+  """One forward pass of the decoder blocks: `batch` rows of `q_len` new tokens over `kv_len` keys."""
+  kv_len = q_len if kv_len is None else kv_len
+  width = llm.num_heads * llm.head_dim
+  per_layer = 2 * llama_layer_matmul_params(llm) * q_len + 4 * q_len * kv_len * width
+  return float(batch * llm.num_layers * per_layer)
+
+
+def vit_matmul_params(vit) -> int:
+  """Params in the matmuls of the blocks a ViT runs, plus the patch embedding (a matmul per patch)."""
+  d = vit.hidden_size
+  return vit.num_blocks * (4 * d * d + 2 * d * vit.intermediate_size) + vit.patch_size ** 2 * 3 * d
+
+
+def vit_forward_flops(vit, images: int) -> float:
+  """One forward pass of a ViT over `images` images (prefix tokens included in the blocks)."""
+  d, t = vit.hidden_size, vit.num_patches + vit.num_prefix_tokens
+  blocks = vit.num_blocks * (2 * (4 * d * d + 2 * d * vit.intermediate_size) * t + 4 * t * t * d)
+  patch = 2 * vit.patch_size ** 2 * 3 * d * vit.num_patches
+  return float(images * (blocks + patch))
+
+
+def vla_vision_flops(cfg, batch: int) -> float:
+  """Forward FLOPs of a VLA's non-LLM prefix work: towers on every view, projector, proprio MLP.
+
+  `cfg` is a `models.vla.VLAConfig` (vision towers, num_views, llm, proprio_dim).
+  """
+  d = cfg.llm.hidden_size
+  flops = 0.0
+  if cfg.vision:
+    images = batch * cfg.num_views
+    flops += sum(vit_forward_flops(v, images) for v in cfg.vision)
+    dv = sum(v.hidden_size for v in cfg.vision)
+    flops += 2.0 * (dv * 4 * dv + 4 * dv * d + d * d) * images * cfg.num_patches
+  if cfg.proprio_dim:
+    flops += 2.0 * (cfg.proprio_dim * d + d * d) * batch
+  return flops
+
+
+def vla_head_flops(cfg, tokens: int) -> float:
+  """Forward FLOPs of the K-way action head on `tokens` hidden states."""
+  return 2.0 * cfg.llm.hidden_size * cfg.num_bins * tokens
