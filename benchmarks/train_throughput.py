@@ -43,7 +43,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks import common  # noqa: E402  (puts the repo root on sys.path, imports ddvla_jax)
 
-import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -108,21 +107,11 @@ def random_batch(cfg: vla_lib.VLAConfig, batch: int, seed: int = 0) -> dict:
 
 
 def build(cfg: vla_lib.VLAConfig, mesh, seed: int = 0):
-  """(state, state shardings, jitted step) as train.py builds them, with random params."""
-  boxed = jax.eval_shape(lambda r: vla_lib.init_params(cfg, r), jax.random.key(seed))
-  param_sh = sharding.param_shardings(boxed, mesh)
-  params = common.random_params(nn.unbox(boxed), seed, out_shardings=param_sh)
-  tx = ts.make_optimizer(ts.OptimizerConfig(weight_decay=0.01))
-  rep = sharding.replicated(mesh)
-  opt_state = jax.jit(tx.init)(params)
-  # Moments follow their params' shardings; leaves made from nothing (step counts) land on one
-  # device and are replicated over the mesh instead.
-  opt_sh = jax.tree_util.tree_map(
-      lambda x: x.sharding if isinstance(x.sharding, jax.sharding.NamedSharding) else rep, opt_state)
-  opt_state = jax.device_put(opt_state, opt_sh)
-  state = ts.TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state,
-                        tx=tx)
-  state_sh = ts.TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx)
+  """(state, jitted step): the training state of `ts.create_train_state` (train.py's builder), random params."""
+  state, state_sh = ts.create_train_state(
+      cfg, ts.OptimizerConfig(weight_decay=0.01), mesh, jax.random.key(seed),
+      init_params=lambda abstract, param_sh: common.random_params(abstract, seed, out_shardings=param_sh))
+  rep = state_sh.step
   tokenizer = ActionTokenizer.from_stats(-np.ones(cfg.action_dim), np.ones(cfg.action_dim),
                                          num_bins=cfg.num_bins)
   step = ts.make_train_step(ts.vla_apply_fn(vla_lib.VLA(cfg)), tokenizer, ts.ObjectiveConfig(),

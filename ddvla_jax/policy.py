@@ -26,6 +26,7 @@ import numpy as np
 
 from ddvla_jax import decoding
 from ddvla_jax.models import vla as vla_lib
+from ddvla_jax.normalize import Normalizer
 from ddvla_jax.tokenizer import ActionTokenizer
 
 Array = jax.Array
@@ -94,7 +95,8 @@ class Policy:
     config: `VLAConfig`.
     action_tokenizer: `ActionTokenizer` (holds the action q01/q99).
     text_tokenizer: a `ddvla_jax.text` tokenizer.
-    norm_stats: dataset stats (data/stats.py layout); `proprio` q01/q99 are used.
+    norm_stats: dataset stats (data/stats.py layout), only to build `normalizer` when that is not given.
+    normalizer: the proprio `Normalizer` (the training pipeline's, mask included).
     decode_config: decoder settings (can be replaced per call of `with_decoding`).
     decoder: `diffusion` or `ar` (the objective it was trained with).
     crop_scale: eval center-crop scale (< 1 when trained with random crops).
@@ -111,6 +113,7 @@ class Policy:
   action_tokenizer: ActionTokenizer
   text_tokenizer: Any
   norm_stats: Optional[dict] = None
+  normalizer: Optional[Normalizer] = None
   decode_config: decoding.DecodeConfig = dataclasses.field(default_factory=decoding.DecodeConfig)
   decoder: str = "diffusion"
   attention: Optional[str] = None
@@ -129,10 +132,10 @@ class Policy:
     self.model = vla_lib.VLA(self.config)
     self.params = nn.unbox(self.params)
     c = self.config
-    self._proprio_norm = None
-    if c.proprio_dim and self.norm_stats is not None and "proprio" in self.norm_stats:
-      g = self.norm_stats["proprio"]
-      self._proprio_norm = ActionTokenizer.from_stats(g["q01"], g["q99"], binary_dims=())
+    if self.normalizer is None and c.proprio_dim and self.norm_stats is not None and "proprio" in self.norm_stats:
+      self.normalizer = Normalizer.from_stats(self.norm_stats["proprio"])
+    if self.normalizer is not None and c.proprio_dim and self.normalizer.dim != c.proprio_dim:
+      raise ValueError(f"the proprio normalizer has {self.normalizer.dim} dims; the model takes {c.proprio_dim}")
     self._infer = jax.jit(self._infer_impl)
 
   # ------------------------------------------------------------ properties
@@ -176,8 +179,8 @@ class Policy:
       view_valid = jnp.broadcast_to(view_valid, (b, c.num_views))
     if c.proprio_dim:
       proprio = jnp.asarray(proprio, jnp.float32)
-      if self._proprio_norm is not None:
-        proprio = self._proprio_norm.normalize(proprio)
+      if self.normalizer is not None:
+        proprio = self.normalizer(proprio)
     else:
       proprio = jnp.zeros((b, 1), jnp.float32)
     return {"images": images, "view_valid": view_valid, "proprio": proprio,

@@ -372,28 +372,27 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   # Params, optimizer and their shardings.
   model = vla_lib.VLA(model_config)
   rng = jax.random.key(cfg.seed)
-  init_fn = lambda r: vla_lib.init_params(model_config, r)
-  boxed = jax.eval_shape(init_fn, rng)
-  param_sh = sharding.param_shardings(boxed, mesh)
-  params = jax.jit(lambda r: nn.unbox(init_fn(r)), out_shardings=param_sh)(rng)
+  init_params = None
   if cfg.model.init_from:
-    if cfg.model.init_from.endswith(".gguf"):  # a llama.cpp LLM (e.g. SmolLM2 for the smol preset)
-      from ddvla_jax.weights import gguf
-      loaded, report = gguf.load_vla_from_gguf(cfg.model.init_from, model_config, jax.device_get(params))
-    else:
-      from ddvla_jax.weights import openvla
-      loaded, report = openvla.load_openvla(cfg.model.init_from, model_config, jax.device_get(params))
-    logging.info("initialized from %s; not in the checkpoint (kept random): %s", cfg.model.init_from, report)
-    params = jax.device_put(loaded, param_sh)
+    def init_params(abstract, param_sh):
+      # Random init first (what the checkpoint lacks stays random), then the loaded weights.
+      params = jax.device_get(jax.jit(lambda r: nn.unbox(vla_lib.init_params(model_config, r)),
+                                      out_shardings=param_sh)(rng))
+      if cfg.model.init_from.endswith(".gguf"):  # a llama.cpp LLM (e.g. SmolLM2 for the smol preset)
+        from ddvla_jax.weights import gguf
+        loaded, report = gguf.load_vla_from_gguf(cfg.model.init_from, model_config, params)
+      else:
+        from ddvla_jax.weights import openvla
+        loaded, report = openvla.load_openvla(cfg.model.init_from, model_config, params)
+      logging.info("initialized from %s; not in the checkpoint (kept random): %s", cfg.model.init_from, report)
+      return loaded
   trainable = None
   if cfg.model.freeze_vision:
-    trainable = {k: jax.tree_util.tree_map(lambda _: not k.startswith("tower_"), v) for k, v in params.items()}
-  tx = ts.make_optimizer(opt_cfg, trainable)
-  opt_state = jax.jit(tx.init)(params)
-  opt_sh = jax.tree_util.tree_map(lambda x: x.sharding, opt_state)
-  state = ts.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state, tx=tx)
-  rep = sharding.replicated(mesh)
-  state_sh = ts.TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx)
+    trainable = lambda p: {k: jax.tree_util.tree_map(lambda _: not k.startswith("tower_"), v) for k, v in p.items()}
+  state, state_sh = ts.create_train_state(model_config, opt_cfg, mesh, rng, init_params=init_params,
+                                          trainable=trainable)
+  rep = state_sh.step
+  params, opt_state, param_sh, opt_sh = state.params, state.opt_state, state_sh.params, state_sh.opt_state
 
   ckpt = checkpoints.Checkpointer(workdir, max_to_keep=cfg.train.keep, async_save=cfg.train.async_checkpoints)
   start = _restore(ckpt, step, fallback, checkpoints.abstract_like(params, param_sh),

@@ -19,7 +19,7 @@ for committed tokens is trained.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import flax
 import jax
@@ -114,6 +114,51 @@ class TrainState:
   @classmethod
   def create(cls, params, tx: optax.GradientTransformation) -> "TrainState":
     return cls(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), tx=tx)
+
+
+def optimizer_shardings(tx: optax.GradientTransformation, params, param_shardings, replicated):
+  """Shardings of `tx.init(params)`: every params-shaped subtree (Adam moments) takes
+  the params' shardings, everything else (step counts, frozen-leaf placeholders) is
+  replicated, so no optimizer leaf is left on one device of a multi-device mesh."""
+  abstract = jax.eval_shape(tx.init, params)
+  masked = lambda x: isinstance(x, optax.MaskedNode)  # a frozen leaf's empty slot (multi_transform)
+  return optax.tree_map_params(tx, lambda x, sh: x if masked(x) else sh, abstract, param_shardings,
+                               transform_non_params=lambda _: replicated, is_leaf=masked)
+
+
+def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Array, *,
+                       init_params: Optional[Callable[[Any, Any], Any]] = None,
+                       trainable: Optional[Callable[[Any], Any]] = None) -> Tuple["TrainState", "TrainState"]:
+  """(state, state shardings) of a VLA on `mesh`, the one builder of training state
+  (train.py, benchmarks/train_throughput.py, tests).
+
+  eval_shape of the init -> param shardings from the logical-axis rules -> params
+  made straight into them (no full host or single-device copy) -> optimizer state
+  jitted into `optimizer_shardings`; the step counter is replicated.
+
+  Args:
+    model_config: `VLAConfig`.
+    init_params: optional `(abstract_params, param_shardings) -> params` replacing the
+      flax init (a pretrained-weights loader; random values for timing); its result is
+      placed on the shardings.
+    trainable: optional `params -> bool pytree` (False leaves are frozen).
+  """
+  import flax.linen as nn
+  from ddvla_jax import sharding
+  from ddvla_jax.models import vla as vla_lib
+  init = lambda r: vla_lib.init_params(model_config, r)
+  boxed = jax.eval_shape(init, rng)
+  param_sh = sharding.param_shardings(boxed, mesh)
+  if init_params is None:
+    params = jax.jit(lambda r: nn.unbox(init(r)), out_shardings=param_sh)(rng)
+  else:
+    params = jax.device_put(init_params(nn.unbox(boxed), param_sh), param_sh)
+  tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
+  rep = sharding.replicated(mesh)
+  opt_sh = optimizer_shardings(tx, params, param_sh, rep)
+  opt_state = jax.jit(tx.init, out_shardings=opt_sh)(params)
+  state = TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state, tx=tx)
+  return state, TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx)
 
 
 def make_action_inputs(cfg: ObjectiveConfig, tokens: jax.Array, rng: jax.Array,

@@ -86,19 +86,6 @@ def test_input_validation_names_the_field(policy):
     policy.with_decoding(decoder="beam")
 
 
-def test_serving_proprio_normalization_matches_training_pipeline():
-  """The policy normalizes raw proprio on device exactly as data/stats.py did for training."""
-  from ddvla_jax.data import stats as stats_lib
-  rng = np.random.default_rng(0)
-  q01 = rng.normal(size=8) - 1.0
-  q99 = q01 + rng.uniform(0.1, 2.0, size=8)
-  q99[3] = q01[3]  # a constant dim
-  group = {"q01": q01.tolist(), "q99": q99.tolist(), "mask": [True] * 8}
-  x = rng.normal(size=(16, 8)).astype(np.float32) * 2
-  served = ActionTokenizer.from_stats(group["q01"], group["q99"], binary_dims=()).normalize(x)
-  np.testing.assert_allclose(np.asarray(served), stats_lib.normalize(x, group), atol=1e-6)
-
-
 def test_vla_config_dict_round_trip_and_unknown_keys():
   from ddvla_jax.models import vla as vla_lib
   cfg = vla_lib.preset("tiny")

@@ -49,6 +49,7 @@ from typing import Sequence, Union
 import numpy as np
 
 from ddvla_jax.data import stats as _stats
+from ddvla_jax.normalize import Normalizer
 from ddvla_jax.data.augment import augment, center_crop  # noqa: F401  (re-exported)
 from ddvla_jax.data.source import EpisodeSource, InMemoryEpisodes, as_source  # noqa: F401  (re-exported)
 from ddvla_jax.data.spec import IMAGE_KEYS, size_hw
@@ -85,6 +86,7 @@ class WindowDataset:
     self.stats = stats if stats is not None else _stats.get_stats(
         self.source, filter_noops=filter_noops, noop_threshold=noop_threshold)
     _stats.validate_stats(self.stats)
+    self.proprio_normalizer = Normalizer.from_stats(self.stats["proprio"])  # the one Policy also uses
     self.source.preload_lowdim()
     table: dict[str, int] = {}
     self._actions, self._proprio, self._steps, self._instr = [], [], [], []
@@ -96,7 +98,7 @@ class WindowDataset:
       steps = np.nonzero(keep)[0].astype(np.int32)
       instr = low.get("instructions") or [low["language_instruction"]] * len(a)
       self._actions.append(a[steps])
-      self._proprio.append(_stats.normalize(np.asarray(low["state"])[steps], self.stats["proprio"]))
+      self._proprio.append(self.proprio_normalizer(np.asarray(low["state"])[steps]))
       self._steps.append(steps)
       self._instr.append(np.array([table.setdefault(instr[t], len(table)) for t in steps], np.int32))
       ep_ids.append(np.full(len(steps), e, np.int32))

@@ -174,19 +174,3 @@ def load_stats(path: str) -> dict:
     except json.JSONDecodeError as e:
       raise ValueError(f"stats file {path} is not valid JSON: {e}") from e
   return validate_stats(stats, where=f"stats file {path}")
-
-
-def normalize(x: np.ndarray, group: dict) -> np.ndarray:
-  """`x: [..., D]` -> `2 (x - q01) / (q99 - q01) - 1` clipped to [-1, 1], float32 (numpy, host side).
-
-  Same convention as `ActionTokenizer.normalize` (OpenVLA's BOUNDS_Q99): dims
-  with `mask` False pass through unchanged and a constant dim (q99 == q01)
-  gets a unit range.
-  """
-  x = np.asarray(x, np.float32)
-  lo, hi = np.asarray(group["q01"], np.float32), np.asarray(group["q99"], np.float32)
-  if x.shape[-1:] != lo.shape:
-    raise ValueError(f"x must be [..., {lo.shape[0]}] to match the stats; got shape {x.shape}")
-  hi = np.where(hi - lo > 1e-8, hi, lo + 1.0)
-  y = np.clip(2.0 * (x - lo) / (hi - lo) - 1.0, -1.0, 1.0)
-  return np.where(np.asarray(group["mask"], bool), y, x).astype(np.float32)

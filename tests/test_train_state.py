@@ -1,0 +1,111 @@
+"""`train_step.create_train_state`: the one builder of params, optimizer state and shardings."""
+import importlib.util
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from _fixtures import REPO, write_tiny_dataset
+from ddvla_jax import sharding, train_step as ts
+from ddvla_jax.models import vla as vla_lib
+
+
+def _benchmark():
+  spec = importlib.util.spec_from_file_location("train_throughput", os.path.join(REPO, "benchmarks",
+                                                                                 "train_throughput.py"))
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
+def _on_mesh(tree, mesh):
+  """True where a leaf lives on the whole mesh (not on one of its devices)."""
+  return [isinstance(x.sharding, jax.sharding.NamedSharding) and x.sharding.mesh == mesh
+          for x in jax.tree_util.tree_leaves(tree)]
+
+
+@pytest.fixture(scope="module")
+def mesh():
+  assert jax.device_count() == 8
+  return sharding.make_mesh(data=2, fsdp=4)
+
+
+TINY = vla_lib.preset("tiny", num_views=1, horizon=2)
+
+
+@pytest.fixture(scope="module")
+def full(mesh):
+  return ts.create_train_state(TINY, ts.OptimizerConfig(), mesh, jax.random.key(0))
+
+
+def test_optimizer_moments_follow_their_params_and_counters_are_replicated(mesh, full):
+  state, sh = full
+  assert all(_on_mesh(state.params, mesh)) and all(_on_mesh(state.opt_state, mesh)) and all(_on_mesh(state.step, mesh))
+  # The arrays sit where the returned shardings say (what checkpoint restore targets).
+  for x, s in zip(jax.tree_util.tree_leaves(state.opt_state), jax.tree_util.tree_leaves(sh.opt_state)):
+    assert x.sharding == s
+  # Adam's moments are split like their params: fsdp-sharded leaves exist in both trees.
+  param_specs = {str(s.spec) for s in jax.tree_util.tree_leaves(sh.params)}
+  opt_specs = {str(s.spec) for s in jax.tree_util.tree_leaves(sh.opt_state)}
+  assert any("fsdp" in p for p in param_specs) and param_specs <= opt_specs | {"PartitionSpec()"}
+  # Step counts (scalars) are replicated, never left on one device.
+  scalars = [s for x, s in zip(jax.tree_util.tree_leaves(state.opt_state), jax.tree_util.tree_leaves(sh.opt_state))
+             if x.ndim == 0]
+  assert scalars and all(s.spec == jax.sharding.PartitionSpec() for s in scalars)
+
+
+def test_frozen_towers_keep_no_moments_and_still_build(mesh, full):
+  frozen = lambda p: {k: jax.tree_util.tree_map(lambda _: not k.startswith("tower_"), v) for k, v in p.items()}
+  full, _ = full
+  part, _ = ts.create_train_state(TINY, ts.OptimizerConfig(), mesh, jax.random.key(0), trainable=frozen)
+  size = lambda t: sum(x.size for x in jax.tree_util.tree_leaves(t))
+  tower = size({k: v for k, v in full.params.items() if k.startswith("tower_")})
+  assert tower > 0 and size(part.opt_state) == size(full.opt_state) - 2 * tower
+  assert all(_on_mesh(part.opt_state, mesh))
+
+
+def test_init_params_replaces_the_init_and_is_placed_on_the_shardings(mesh):
+  ones = lambda abstract, _: jax.tree_util.tree_map(lambda a: np.ones(a.shape, a.dtype), abstract)
+  state, sh = ts.create_train_state(TINY, ts.OptimizerConfig(), mesh, jax.random.key(0), init_params=ones)
+  leaves = jax.tree_util.tree_leaves(state.params)
+  assert all(float(np.asarray(x).min()) == 1.0 for x in leaves)
+  assert [x.sharding for x in leaves] == jax.tree_util.tree_leaves(sh.params)
+
+
+def test_train_and_benchmark_build_the_same_state_shardings(mesh, tmp_path, monkeypatch):
+  """train.py and benchmarks/train_throughput.py both go through `create_train_state`, so the
+  state they time is the state that trains (they had diverged: only the benchmark replicated
+  the optimizer's step counts)."""
+  from ml_collections import config_flags  # noqa: F401  (configs import ml_collections)
+  from ddvla_jax import train
+  built = []
+  real = ts.create_train_state
+
+  def spy(*args, **kwargs):
+    out = real(*args, **kwargs)
+    built.append(out)
+    return out
+
+  monkeypatch.setattr(ts, "create_train_state", spy)
+  cfg_mod = importlib.util.spec_from_file_location("libero_cfg", os.path.join(REPO, "configs", "libero.py"))
+  mod = importlib.util.module_from_spec(cfg_mod)
+  cfg_mod.loader.exec_module(mod)
+  cfg = mod.get_config("tiny")
+  cfg.data.source = "rlds"
+  cfg.data.rlds_dir = write_tiny_dataset(tmp_path / "data")
+  cfg.mesh.fsdp = 4
+  cfg.train.steps = cfg.optim.total_steps = 1
+  train.train(cfg, str(tmp_path / "wd"))
+  assert len(built) == 1
+  state, sh = built[0]
+  train_mesh = jax.tree_util.tree_leaves(sh.params)[0].mesh
+  assert all(_on_mesh(state.opt_state, train_mesh))
+  with open(tmp_path / "wd" / "meta" / "model_config.json") as f:
+    model_config = vla_lib.VLAConfig.from_dict(json.load(f))
+  _benchmark().build(model_config, train_mesh)
+  assert len(built) == 2
+  bench_sh = built[1][1]
+  same = jax.tree_util.tree_map(lambda a, b: a == b, sh.opt_state, bench_sh.opt_state)
+  assert all(jax.tree_util.tree_leaves(same)) and jax.tree_util.tree_leaves(sh.params) == jax.tree_util.tree_leaves(bench_sh.params)
