@@ -38,7 +38,7 @@ def first_frames(suite: str, variant: str | None, image_size: int) -> np.ndarray
   key = (suite, variant, image_size)
   if key not in _FRAMES:
     t0 = time.time()
-    env = make_env(suite, variant=variant, image_size=image_size)
+    env = make_env(suite, perturbation=variant, image_size=image_size)
     tids = np.arange(env.num_tasks, dtype=np.int32)
     state = env.reset(jax.random.PRNGKey(0), tids, np.zeros_like(tids))
     images = np.asarray(jax.device_get(state.obs["images"]))
@@ -70,7 +70,7 @@ def ood_sheet(out_dir: str, image_size: int) -> str:
   """Writes ood_sheet.png: rows = OOD_TASKS, columns = base | vision | layout."""
   tids = np.asarray(OOD_TASKS, np.int32)
   base_env = make_env(OOD_SUITE, image_size=image_size)
-  lang_env = make_env(OOD_SUITE, variant="lang", image_size=image_size, render=False)
+  lang_env = make_env(OOD_SUITE, perturbation="lang", image_size=image_size, render=False)
   frames = {v: first_frames(OOD_SUITE, v, image_size)[tids] for v in (None, "vision", "layout")}
   base_instr, lang_instr = base_env.instructions(tids), lang_env.instructions(tids)
   imgs, labels = [], []

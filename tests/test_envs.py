@@ -1,4 +1,4 @@
-"""MJX suite: tables, variants and input validation (no physics compile; fast)."""
+"""MJX suite: tables, OOD perturbations and input validation (no physics compile; fast)."""
 import mujoco
 import numpy as np
 import pytest
@@ -24,6 +24,9 @@ def test_four_suites_ten_tasks_fifty_inits():
     q = np.asarray(env._init_qpos)
     for t in range(10):
       assert len({tuple(np.round(r, 5)) for r in q[t]}) == 50
+  # Each MJX suite takes the step limit of the LIBERO suite it mirrors (one source: envs/libero.py).
+  assert tasks_lib.MAX_STEPS == {"spatial": 220, "object": 280, "goal": 300, "long": 520}
+  assert tasks_lib.SUITES == ("spatial", "object", "goal", "long")
 
 
 def test_robot_is_primitive_panda(goal):
@@ -56,8 +59,11 @@ def test_init_tables_deterministic():
 def test_unknown_names_raise(goal):
   with pytest.raises(ValueError, match="unknown suite"):
     suite_lib.make_env("kitchen")
-  with pytest.raises(ValueError, match="unknown variant"):
-    suite_lib.make_env("goal", variant="weather", render=False)
+  with pytest.raises(ValueError, match=r"unknown perturbation 'weather' \(bad part\(s\) \['weather'\]\)"):
+    suite_lib.make_env("goal", perturbation="weather", render=False)
+  with pytest.raises(ValueError, match="unknown perturbation 'lang\+fog'"):
+    suite_lib.parse_perturbation("lang+fog")
+  assert suite_lib.parse_perturbation("lang+vision") == {"lang", "vision"} and not suite_lib.parse_perturbation(None)
   with pytest.raises(ValueError, match="unknown camera"):
     suite_lib.make_env("goal", cameras=("top",), render=False)
   with pytest.raises(ValueError, match="unknown task"):
@@ -70,7 +76,7 @@ def test_unknown_names_raise(goal):
     goal.reset(None, np.zeros((2, 2), np.int32), np.zeros((2, 2), np.int32))
 
 
-def test_lang_variant_changes_only_instructions(goal):
+def test_lang_perturbation_changes_only_instructions(goal):
   lang = suite_lib.Env("goal", "lang", render=False)
   assert all(a != b for a, b in zip(goal.instructions(range(10)), lang.instructions(range(10))))
   assert lang.instructions([1])[0] == "slice open the top drawer and place the bowl inside"
@@ -81,7 +87,7 @@ def test_lang_variant_changes_only_instructions(goal):
   assert custom.instructions([0]) == goal.instructions([0])
 
 
-def test_vision_variant_changes_only_listed_geoms(goal):
+def test_vision_perturbation_changes_only_listed_geoms(goal):
   vis = suite_lib.Env("goal", "vision", render=False)
   m0, m1 = goal.mj_model, vis.mj_model
   listed = set(tasks_lib.GOAL_VISION)
@@ -119,7 +125,7 @@ def test_vision_success_bands_follow_the_rescaled_sizes():
   assert tasks_lib.apply_vision(tasks_lib.get_suite("goal")).tasks[0].success == base.tasks[0].success
 
 
-def test_layout_variant_mirrors_positions_only(goal):
+def test_layout_perturbation_mirrors_positions_only(goal):
   lay = suite_lib.Env("goal", "layout", render=False)
   q0, q1 = np.asarray(goal._init_qpos), np.asarray(lay._init_qpos)
   for n, a in goal._free_qadr.items():
@@ -167,7 +173,7 @@ def test_jitted_rollout_takes_the_suite_step_limit(goal):
 
 
 def test_pick_centres_tightly_only_over_objects_nearly_as_wide_as_the_gripper():
-  """The vision variant's enlarged bowls get a 5 mm hover tolerance; base plans keep 2 cm."""
+  """The vision perturbation's enlarged bowls get a 5 mm hover tolerance; base plans keep 2 cm."""
   for name in ("spatial", "goal"):
     base = tasks_lib.get_suite(name)
     vis = tasks_lib.apply_vision(base)

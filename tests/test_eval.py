@@ -40,7 +40,7 @@ def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, e
     assert key in r1
   assert (out1 / "decoding_order.png").stat().st_size > 1000
   # The same seed twice gives the same results; here in-process, from the checkpoint dir alone.
-  from ddvla_jax import eval as eval_lib
+  from ddvla_jax.evaluation import mjx as eval_lib
   from ddvla_jax.policy import Policy
   policy = Policy.from_checkpoint(str(workdir))
   kw = dict(task_ids=[0, 3], episodes_per_task=2, max_steps=8, seed=3, image_size=32)
@@ -68,7 +68,7 @@ def test_eval_bad_input(workdir, tmp_path, env_vars):
   assert p.returncode == 2 and "not a ddvla_jax training workdir" in p.stderr
   p = run_module("ddvla_jax.eval", f"--workdir={workdir}", "--suite=kitchen", check=False, env=env_vars)
   assert p.returncode == 2 and "unknown suite 'kitchen'" in p.stderr
-  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", "--suite=spatial", "--variant=rainbow", check=False,
+  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", "--suite=spatial", "--perturbation=rainbow", check=False,
                  env=env_vars)
   assert p.returncode == 2 and "rainbow" in p.stderr
   # A checkpoint whose stored config lacks a section.

@@ -17,7 +17,7 @@ import numpy as np
 from ddvla_jax._device import device_name
 
 
-def evaluate(suite: str, variant: str | None = None, inits: int = 50, tasks=None,
+def evaluate(suite: str, perturbation: str | None = None, inits: int = 50, tasks=None,
              batch: int | None = None, first_init: int = 0) -> dict:
   """Expert success per task over init states first_init..first_init+inits-1.
 
@@ -27,7 +27,7 @@ def evaluate(suite: str, variant: str | None = None, inits: int = 50, tasks=None
   import jax
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import suite as suite_lib
-  env = suite_lib.make_env(suite, variant, render=False)
+  env = suite_lib.make_env(suite, perturbation, render=False)
   ex = expert_lib.Expert(env)
   tasks = list(range(env.num_tasks)) if tasks is None else list(tasks)
   tids = np.repeat(np.asarray(tasks, np.int32), inits)
@@ -71,7 +71,7 @@ def markdown(results: dict) -> str:
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__)
   p.add_argument("--suites", default="spatial,object,goal,long")
-  p.add_argument("--variant", default=None)
+  p.add_argument("--perturbation", default=None, help="OOD perturbation: lang | vision | layout ('+'-joinable)")
   p.add_argument("--inits", type=int, default=50)
   p.add_argument("--first-init", type=int, default=0)
   p.add_argument("--tasks", default=None, help="comma-separated task ids (default all)")
@@ -88,11 +88,12 @@ def main(argv=None):
       results = json.load(f).get("results", {})
   tasks = None if args.tasks is None else [int(x) for x in args.tasks.split(",")]
   for s in args.suites.split(","):
-    results.setdefault(s, {}).update(evaluate(s, args.variant, args.inits, tasks, args.batch,
+    results.setdefault(s, {}).update(evaluate(s, args.perturbation, args.inits, tasks, args.batch,
                                                args.first_init))
     if args.out:
       with open(args.out, "w") as f:
-        json.dump(dict(device=f"{device_name()}, jax {jax.__version__}", variant=args.variant, results=results), f, indent=1)
+        json.dump(dict(device=f"{device_name()}, jax {jax.__version__}", perturbation=args.perturbation,
+                       results=results), f, indent=1)
   print(markdown(results))
 
 

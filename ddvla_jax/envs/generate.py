@@ -55,19 +55,19 @@ def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progre
   return out, success
 
 
-def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, variant=None, progress=True,
+def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation=None, progress=True,
                    stats=None):
   if episodes_per_task <= 0:
     raise ValueError(f"episodes_per_task must be positive, got {episodes_per_task}")
   for name in suite_names(suite):
-    yield from _iter_suite_episodes(name, episodes_per_task, rng_seed, image_size, variant, progress, stats)
+    yield from _iter_suite_episodes(name, episodes_per_task, rng_seed, image_size, perturbation, progress, stats)
 
 
-def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, variant, progress, stats):
+def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress, stats):
   import jax
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import suite as suite_lib
-  env = suite_lib.make_env(suite, variant, image_size=image_size, seed=rng_seed)
+  env = suite_lib.make_env(suite, perturbation, image_size=image_size, seed=rng_seed)
   expert = expert_lib.Expert(env)
   n_init = env.num_inits
   bar, tick = None, None
@@ -86,7 +86,7 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, variant
     done = 0
     seed_off = 0
     while done < episodes_per_task:
-      e = env if seed_off == 0 else suite_lib.make_env(suite, variant, image_size=image_size,
+      e = env if seed_off == 0 else suite_lib.make_env(suite, perturbation, image_size=image_size,
                                                        seed=rng_seed + 7919 * seed_off)
       ex = expert if seed_off == 0 else expert_lib.Expert(e)
       want = min(n_init, episodes_per_task - done)
@@ -111,20 +111,10 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, variant
 
 
 def generate_episodes(suite: str, episodes_per_task: int, rng_seed: int = 1, image_size: int = 128,
-                      variant: str | None = None, progress: bool = False) -> list:
+                      perturbation: str | None = None, progress: bool = False) -> list:
   """In-memory demos: list of {"image", "wrist_image": [T, H, W, 3] uint8, "state": [T, 8],
   "action": [T, 7] float32, "language_instruction": str}, successful episodes only."""
-  return list(_iter_episodes(suite, episodes_per_task, rng_seed, image_size, variant, progress))
-
-
-def write_video(path: str, frames, fps: int = 20):
-  """frames: [T, H, W, 3] uint8 (or [T, V, H, W, 3], views side by side) -> gif/mp4."""
-  import imageio
-  frames = np.asarray(frames)
-  if frames.ndim == 5:
-    frames = np.concatenate(list(frames.transpose(1, 0, 2, 3, 4)), axis=2)
-  imageio.mimsave(path, list(frames), duration=1.0 / fps) if path.endswith(".gif") else \
-      imageio.mimsave(path, list(frames), fps=fps)
+  return list(_iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress))
 
 
 def main(argv=None):
@@ -133,7 +123,7 @@ def main(argv=None):
   p.add_argument("--episodes-per-task", type=int, default=50)
   p.add_argument("--out", required=True)
   p.add_argument("--image-size", type=int, default=128)
-  p.add_argument("--variant", default=None)
+  p.add_argument("--perturbation", default=None, help="OOD perturbation: lang | vision | layout ('+'-joinable)")
   p.add_argument("--seed", type=int, default=1,
                  help="init-state seed (0 is the evaluation benchmark; demos default to 1)")
   p.add_argument("--video", action="store_true", help="also write one gif per task to OUT/videos")
@@ -144,18 +134,19 @@ def main(argv=None):
   except ValueError as e:
     p.error(str(e))
   from ddvla_jax.data import rlds
+  from ddvla_jax.envs import video
   os.makedirs(args.out, exist_ok=True)
   vid_dir = os.path.join(args.out, "videos")
   seen = set()
 
   def episodes():
     for ep in _iter_episodes(args.suite, args.episodes_per_task, args.seed, args.image_size,
-                             args.variant):
+                             args.perturbation):
       if args.video and ep["language_instruction"] not in seen:
         seen.add(ep["language_instruction"])
         os.makedirs(vid_dir, exist_ok=True)
         name = ep["language_instruction"].replace(" ", "_")[:80]
-        write_video(os.path.join(vid_dir, f"{name}.gif"),
+        video.write_video(os.path.join(vid_dir, f"{name}.gif"),
                     np.stack([ep["image"], ep["wrist_image"]], 1))
       yield ep
 

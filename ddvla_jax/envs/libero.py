@@ -24,7 +24,7 @@ evaluation protocol (`experiments/robot/libero/run_libero_eval.py`):
   (task, e) gets the same layout in any order and on any worker (same
   distribution as OpenVLA's, not its exact per-episode draws);
 - step limits 220 / 280 / 300 / 520 (/ 400 for libero_90) policy steps, the
-  same for every LIBERO-PRO variant of a base suite; success is the env's
+  same for every LIBERO-PRO perturbation of a base suite; success is the env's
   `done` (its BDDL goal check).
 
 Gripper convention. robosuite's Panda gripper takes -1 = open, +1 = close.
@@ -68,6 +68,7 @@ BASE_MAX_STEPS = {    # policy steps after warm-up; longest training demo + marg
     "libero_10": 520,
     "libero_90": 400,
 }
+STANDARD_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")  # have LIBERO-PRO versions
 PRO_SUFFIXES = ("_lan", "_object", "_swap", "_task")
 GRIPPER_CONVENTIONS = ("libero", "openvla")
 INSTRUCTION_SOURCES = ("auto", "task", "bddl")
@@ -84,7 +85,7 @@ def base_suite(suite: str) -> str:
 
 
 def suite_max_steps(suite: str) -> int:
-  """Episode step limit (policy steps, warm-up excluded) of a suite and all its PRO variants."""
+  """Episode step limit (policy steps, warm-up excluded) of a suite and all its PRO perturbations."""
   return BASE_MAX_STEPS[base_suite(suite)]
 
 
@@ -93,9 +94,14 @@ def default_instruction_source(suite: str) -> str:
   return "bddl" if suite.endswith(("_lan", "_task")) else "task"
 
 
+def mix_seed(*parts: int) -> int:
+  """A uint32 seed from ints, independent across different tuples (numpy's SeedSequence hash)."""
+  return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
+
+
 def layout_seed(seed: int, task_id: int, init_state: int) -> int:
   """uint32 numpy seed set before the reset of episode (task_id, init_state)."""
-  return int(np.random.SeedSequence([int(seed), int(task_id), int(init_state)]).generate_state(1)[0])
+  return mix_seed(seed, task_id, init_state)
 
 
 def flip_image(img: np.ndarray) -> np.ndarray:
@@ -181,13 +187,17 @@ def _import_libero():
   return benchmark, get_libero_path, OffScreenRenderEnv
 
 
-def get_suite(suite: str):
-  """The `libero.libero.benchmark` suite object (task order 0, as OpenVLA), with clear errors."""
+def pro_perturbation(suite: str) -> Optional[str]:
+  """The LIBERO-PRO perturbation of a suite (`lan`, `object`, `swap`, `task`), None for base suites."""
+  return suite[len(base_suite(suite)):].lstrip("_") or None
+
+
+def benchmark_suite(suite: str):
+  """LIBERO's own `benchmark` object of a suite (task order 0, as OpenVLA), with clear errors."""
   benchmark, _, _ = _import_libero()
   names = benchmark.get_benchmark_dict()
   if suite.lower() not in names:
-    runnable = sorted(b + s for b in ("libero_spatial", "libero_object", "libero_goal", "libero_10")
-                      for s in ("",) + PRO_SUFFIXES)
+    runnable = sorted(b + s for b in STANDARD_SUITES for s in ("",) + PRO_SUFFIXES)
     raise ValueError(f"unknown LIBERO suite {suite!r}; standard and LIBERO-PRO suites: {runnable}")
   base_suite(suite)  # raises for suites without a known step limit
   with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints "[info] Applying task order ..." per call
@@ -236,7 +246,7 @@ class LiberoTaskEnv:
       raise ValueError(f"image_size and env_image_size must be >= 1; got {image_size}, {env_image_size}")
     _, get_libero_path, OffScreenRenderEnv = _import_libero()
     self.suite_name = suite
-    self.suite = get_suite(suite)
+    self.suite = benchmark_suite(suite)
     if not 0 <= int(task_id) < self.suite.n_tasks:
       raise ValueError(f"task_id={task_id} is out of range for {suite} ({self.suite.n_tasks} tasks)")
     self.task_id = int(task_id)

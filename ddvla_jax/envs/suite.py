@@ -18,7 +18,7 @@ from ddvla_jax.envs._mjx import mjx
 
 from ddvla_jax.envs import robot, scene, tasks as tasks_lib
 
-VARIANTS = ("lang", "vision", "layout")
+PERTURBATIONS = ("lang", "vision", "layout")  # OOD perturbations (docs/mjx_envs.md); "+"-joinable
 ACTION_DIM = 7
 PROPRIO_DIM = 8
 
@@ -39,21 +39,22 @@ class EnvState:
   reward: jax.Array       # [B] float32: 1 on the step the task first succeeds
 
 
-def _parse_variant(variant):
-  if variant is None or variant in ("", "none", "id"):
+def parse_perturbation(perturbation: str | None) -> frozenset:
+  """'lang+vision' -> {'lang', 'vision'}; None / '' / 'none' -> {} (the base suite)."""
+  if perturbation is None or perturbation in ("", "none", "id"):
     return frozenset()
-  parts = frozenset(variant.split("+"))
-  bad = sorted(parts - set(VARIANTS))
+  parts = frozenset(str(perturbation).split("+"))
+  bad = sorted(parts - set(PERTURBATIONS))
   if bad:
-    raise ValueError(f"unknown variant {variant!r} (bad part(s) {bad}); expected None or a '+'-join "
-                     f"of {VARIANTS}")
+    raise ValueError(f"unknown perturbation {perturbation!r} (bad part(s) {bad}); expected None or a '+'-join "
+                     f"of {PERTURBATIONS}")
   return parts
 
 
 class Env:
   """One suite as a batched MJX environment (build with `make_env`)."""
 
-  def __init__(self, suite: str, variant: str | None = None, image_size: int = 128,
+  def __init__(self, suite: str, perturbation: str | None = None, image_size: int = 128,
                cameras: Sequence[str] = ("agentview", "wrist"), render: bool = True,
                instructions: dict | None = None, lang_index: int = 0, seed: int = 0):
     if suite not in tasks_lib.SUITES:
@@ -67,12 +68,12 @@ class Env:
     if int(image_size) <= 0:
       raise ValueError(f"image_size must be positive, got {image_size}")
     self.suite_name = suite
-    self.variant = variant
-    self._variant = _parse_variant(variant)
+    self.perturbation = perturbation
+    self._perturbation = parse_perturbation(perturbation)
     spec = tasks_lib.get_suite(suite)
-    if "vision" in self._variant:
+    if "vision" in self._perturbation:
       spec = tasks_lib.apply_vision(spec)
-    self.mirror = "layout" in self._variant
+    self.mirror = "layout" in self._perturbation
     self.spec = spec
     self.image_size = int(image_size)
     self.cameras = cameras
@@ -81,7 +82,7 @@ class Env:
     self.num_inits = tasks_lib.NUM_INITS
     self.task_names = [t.name for t in spec.tasks]
     self._instructions = [t.instruction for t in spec.tasks]
-    if "lang" in self._variant:
+    if "lang" in self._perturbation:
       self._instructions = [t.paraphrases[lang_index % len(t.paraphrases)] for t in spec.tasks]
     for k, v in (instructions or {}).items():
       self._instructions[self.task_id(k) if isinstance(k, str) else self._check_tid(k)] = str(v)
@@ -221,8 +222,8 @@ class Env:
     self._succ = tuple(jnp.asarray(x) for x in (kind, a, b, lo, hi))
 
   def _appearance(self):
-    """Renderer material overrides of the vision variant: per-geom specular / checker size."""
-    if "vision" not in self._variant:
+    """Renderer material overrides of the vision perturbation: per-geom specular / checker size."""
+    if "vision" not in self._perturbation:
       return {}
     G = self.mj_model.ngeom
     spec, chk = np.zeros((G,), np.float32), np.zeros((G,), np.float32)
@@ -371,22 +372,22 @@ def _check_overlaps(s, pos, where):
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_env(suite, variant, image_size, cameras, render, seed):
-  return Env(suite, variant, image_size, cameras, render=render, seed=seed)
+def _cached_env(suite, perturbation, image_size, cameras, render, seed):
+  return Env(suite, perturbation, image_size, cameras, render=render, seed=seed)
 
 
-def make_env(suite: str, variant: str | None = None, image_size: int = 128,
+def make_env(suite: str, perturbation: str | None = None, image_size: int = 128,
              cameras: Sequence[str] = ("agentview", "wrist"), render: bool = True,
              instructions: dict | None = None, seed: int = 0) -> Env:
-  """Builds (or returns the cached) env for a suite and OOD variant.
+  """Builds (or returns the cached) env for a suite and OOD perturbation.
 
-  variant: None | 'lang' | 'vision' | 'layout' | '+'-joins (e.g. 'lang+vision').
+  perturbation: None | 'lang' | 'vision' | 'layout' | '+'-joins (e.g. 'lang+vision').
   instructions: optional {task id or name: string} overriding instructions.
   """
   cams = (cameras,) if isinstance(cameras, str) else tuple(cameras)
   if instructions:
-    return Env(suite, variant, image_size, cams, render=render, instructions=instructions, seed=seed)
-  return _cached_env(suite, variant, int(image_size), cams, bool(render), int(seed))
+    return Env(suite, perturbation, image_size, cams, render=render, instructions=instructions, seed=seed)
+  return _cached_env(suite, perturbation, int(image_size), cams, bool(render), int(seed))
 
 
 def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int = 8,

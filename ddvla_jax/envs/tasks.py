@@ -2,7 +2,7 @@
 
 A suite is one scene (one compiled model, so any mix of its tasks batches
 together); a task is an instruction, a paraphrase set (the `lang` OOD
-variant), a base layout with per-init noise (50 seeded init states), a success
+perturbation), a base layout with per-init noise (50 seeded init states), a success
 predicate (conjunction of clauses on the state) and a scripted-expert plan
 (waypoints on privileged object poses), all plain data.
 
@@ -24,12 +24,15 @@ from typing import Callable
 
 import numpy as np
 
-from ddvla_jax.envs import robot
+from ddvla_jax.envs import libero, robot
 from ddvla_jax.envs.scene import Body, Geom
 
 NUM_INITS = 50
-SUITES = ("spatial", "object", "goal", "long")
-MAX_STEPS = {"spatial": 220, "object": 280, "goal": 300, "long": 520}  # LIBERO's limits
+# Each MJX suite mirrors one LIBERO suite and takes its episode step limit from the LIBERO adapter,
+# the one home of those limits.
+LIBERO_SUITE = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal", "long": "libero_10"}
+SUITES = tuple(LIBERO_SUITE)
+MAX_STEPS = {name: libero.suite_max_steps(base) for name, base in LIBERO_SUITE.items()}
 
 
 @dataclasses.dataclass
@@ -151,7 +154,7 @@ def pick(s: Suite, obj, lift_z=TRANSIT_Z, yaw=0.0, approach_z=None):
   body = s.body(obj)
   h = body.half_height
   dz = float(np.clip(h - 0.02, 0.0, 0.03))
-  # An object nearly as wide as the open gripper (the vision variant's enlarged bowls)
+  # An object nearly as wide as the open gripper (the vision perturbation's enlarged bowls)
   # leaves the fingers < 8 mm of play: centre tightly over it before descending, or a
   # finger lands on its rim. (The fingers close along the body's y half-size at yaw 0.)
   play = robot.FINGER_OPEN - body.geoms[0].size[1]
@@ -515,13 +518,14 @@ _BUILDERS = {"spatial": _spatial, "object": _object, "goal": _goal, "long": _lon
 
 
 def get_suite(name: str) -> Suite:
+  """The MJX suite spec (scene, tasks, plans) named `name` (one of `SUITES`)."""
   if name not in _BUILDERS:
     raise ValueError(f"unknown suite {name!r}; expected one of {SUITES}")
   return _BUILDERS[name]()
 
 
 def apply_vision(s: Suite) -> Suite:
-  """The `vision` variant: recolour / rescale the geoms listed in suite.vision (physics and
+  """The `vision` perturbation: recolour / rescale the geoms listed in suite.vision (physics and
   the success clauses' resting-height bands too)."""
   base, s = s, copy.deepcopy(s)
   for b in s.bodies:
@@ -538,7 +542,7 @@ def apply_vision(s: Suite) -> Suite:
           if g2 is not g and g.name.endswith("_g"):
             g2.size = (g2.size[0] * sc, g2.size[1] * sc, g2.size[2] * sc)
             g2.pos = tuple(float(x) * sc for x in g2.pos)
-  for t in s.tasks:  # identity colours of recoloured geoms follow the variant
+  for t in s.tasks:  # identity colours of recoloured geoms follow the perturbation
     for gname in list(t.rgba):
       if "rgba" in s.vision.get(gname, {}):
         t.rgba[gname] = s.vision[gname]["rgba"]
@@ -553,7 +557,7 @@ def _follow_sizes(clause, old: Suite, new: Suite):
   band written for the base sizes would reject the enlarged object resting where it
   physically must (the 15%-larger bowl lifts the cheese on it by 4.5 mm).
   Assumes the clause is an on/in relation: a side-by-side one (plate_front: plate next
-  to the stove) would shift by -half_height(ref) instead, and no variant rescales the
+  to the stove) would shift by -half_height(ref) instead, and no perturbation rescales the
   bodies of such a clause.
   """
   if clause[0] != "rel":

@@ -1,13 +1,15 @@
 """Looking at rollouts: episode videos (mp4, else gif), PNGs and labelled contact sheets.
 
 Only imageio + Pillow are needed. mp4 needs an ffmpeg backend for imageio
-(`imageio-ffmpeg` or `av`); without one, `write_video` writes a GIF next to the
-requested path and returns that path.
+(`pip install imageio-ffmpeg`, or `av`); without one, `write_video` writes a GIF
+next to the requested path, says so once per process on stderr (one line) and
+returns the path it wrote.
 """
 from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 import textwrap
 from typing import Sequence
 
@@ -43,6 +45,16 @@ def mp4_available() -> bool:
   return any(importlib.util.find_spec(m) is not None for m in ("imageio_ffmpeg", "av"))
 
 
+_NOTED_NO_MP4 = []  # the fallback note is printed once per process, not once per video
+
+
+def _note_gif_fallback(path: str, gif: str, why: str) -> None:
+  if not _NOTED_NO_MP4:
+    _NOTED_NO_MP4.append(path)
+    print(f"note: {why}; writing GIF {gif} instead of {os.path.basename(path)} "
+          "(pip install imageio-ffmpeg for mp4)", file=sys.stderr, flush=True)
+
+
 def write_video(path: str, frames, fps: float = 20) -> str:
   """Writes frames [T, H, W, 3] (or [T, V, H, W, 3], views side by side) uint8.
 
@@ -62,14 +74,20 @@ def write_video(path: str, frames, fps: float = 20) -> str:
   if ext not in (".mp4", ".gif"):
     raise ValueError(f"video path must end in .mp4 or .gif, got {path!r}")
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  if ext == ".mp4" and mp4_available():
-    # yuv420p needs even sizes; pad by one pixel where needed.
-    ph, pw = f.shape[1] % 2, f.shape[2] % 2
-    if ph or pw:
-      f = np.pad(f, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="edge")
-    iio.imwrite(path, f, fps=fps, codec="libx264")
-    return path
   gif = root + ".gif"
+  if ext == ".mp4":
+    if not mp4_available():
+      _note_gif_fallback(path, gif, "no ffmpeg backend for imageio")
+    else:
+      # yuv420p needs even sizes; pad by one pixel where needed.
+      ph, pw = f.shape[1] % 2, f.shape[2] % 2
+      if ph or pw:
+        f = np.pad(f, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="edge")
+      try:
+        iio.imwrite(path, f, fps=fps, codec="libx264")
+        return path
+      except (OSError, RuntimeError, ValueError) as e:  # a backend without libx264 / an ffmpeg binary
+        _note_gif_fallback(path, gif, f"mp4 writing failed ({type(e).__name__}: {str(e)[:80]})")
   images = [Image.fromarray(x) for x in f]
   images[0].save(gif, save_all=True, append_images=images[1:], loop=0,
                  duration=max(int(round(1000.0 / fps)), 20), optimize=False)

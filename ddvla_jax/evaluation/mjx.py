@@ -1,0 +1,203 @@
+"""Batched MJX evaluation of a training workdir.
+
+    python -m ddvla_jax.eval --workdir=DIR [--step=N] --suite=spatial|object|goal|long|all \
+        [--perturbation=lang|vision|layout] [--episodes_per_task=50] [--steps=12 --ranking=... --noremask ...]
+
+Loads everything from the workdir (params, tokenizers, norm stats) through
+`Policy.from_checkpoint`, and runs every task x init state of a suite as one batch:
+policy inference and env steps inside one jitted `lax.scan` (envs.rollout), action
+chunks executed open-loop for H steps (`--replan` for fewer). With several devices the
+episodes are split over them. The env renders at the camera size the policy was trained
+on (`policy.source_image_size`). Writes `OUT/results.json` (the shared schema of
+`ddvla_jax.evaluation.results`, plus `compile_time_s`, `num_devices` and per-task
+`success_by_init`), prints the table, and optionally rollout videos and the
+decoding-order figure. `--suite=all` also writes `all_step<N>.json`
+({"suites": {name: results}, "success_rate": mean}).
+"""
+from __future__ import annotations
+
+import datetime
+import os
+import sys
+import time
+from typing import Any, Dict, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags, logging
+
+from ddvla_jax._device import device_name
+from ddvla_jax.evaluation import DEFAULT_SEED
+from ddvla_jax.evaluation import flags as eval_flags
+from ddvla_jax.evaluation import results as results_lib
+from ddvla_jax.evaluation.policies import CheckpointPolicy, decoder_info
+from ddvla_jax.evaluation.results import EvalError
+from ddvla_jax.evaluation.table import format_table
+
+_PERTURBATION = flags.DEFINE_string("perturbation", None, "OOD perturbation of the MJX suite: lang | vision | "
+                                    "layout, or a '+'-join (docs/mjx_envs.md).")
+_FIGURE = flags.DEFINE_bool("figure", True, "Write the decoding-order figure.")
+DEFAULT_SUITE = "spatial"
+
+
+def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
+                   task_ids: Optional[Sequence[int]] = None, episodes_per_task: int = 50, seed: int = DEFAULT_SEED,
+                   replan: Optional[int] = None, max_steps: Optional[int] = None, image_size: Optional[int] = None,
+                   out_dir: Optional[str] = None, video: bool = False, videos_per_task: int = 2,
+                   figure: bool = True, token_freq: Optional[np.ndarray] = None) -> Dict[str, Any]:
+  """Runs every (task, init state) of `suite` in one batch; returns the results dict.
+
+  image_size: env render size (default: `policy.source_image_size`, else the model's, at least 32).
+  """
+  from ddvla_jax import envs
+  from ddvla_jax.envs.tasks import NUM_INITS
+  try:
+    env = envs.make_env(suite, perturbation=perturbation,
+                        image_size=image_size or policy.source_image_size or max(policy.image_size, 32))
+  except ValueError as e:
+    raise EvalError(str(e)) from e
+  num_tasks = len(env.task_names)
+  task_list = list(range(num_tasks)) if task_ids is None else [int(t) for t in task_ids]
+  bad = [t for t in task_list if not 0 <= t < num_tasks]
+  if bad:
+    raise EvalError(f"task ids {bad} are out of range for suite {suite!r} ({num_tasks} tasks)")
+  if not 1 <= episodes_per_task <= NUM_INITS:
+    raise EvalError(f"episodes_per_task must be in [1, {NUM_INITS}]; got {episodes_per_task}")
+  tids = np.repeat(np.asarray(task_list, np.int32), episodes_per_task)                # [N]
+  iids = np.tile(np.arange(episodes_per_task, dtype=np.int32), len(task_list))        # [N]
+  if max_steps is None:  # the suite's limit (LIBERO's), fixed on the host before jit
+    max_steps = int(np.max(env.max_steps(tids)))
+  instructions = env.instructions(tids)
+  rng = jax.random.key(seed)
+  n_dev = jax.device_count()
+  if n_dev > 1 and len(tids) % n_dev == 0:
+    # Episodes split over devices; everything downstream follows the batch sharding.
+    from ddvla_jax import sharding
+    mesh = sharding.make_mesh(data=n_dev)
+    tids_d = jax.device_put(tids, sharding.batch_sharding(mesh, 1))
+    iids_d = jax.device_put(iids, sharding.batch_sharding(mesh, 1))
+  else:
+    tids_d, iids_d = jnp.asarray(tids), jnp.asarray(iids)
+  # One compiled rollout per (policy, env, episode set): repeated evaluations
+  # (seeds, determinism checks) reuse it.
+  cache = policy.__dict__.setdefault("_rollout_cache", {})
+  key = (id(env), tuple(instructions), replan, max_steps, tids_d.shape, str(getattr(tids_d, "sharding", "")))
+  t0 = time.perf_counter()
+  if key not in cache:
+    policy_fn = policy.policy_fn(instructions)
+    run = jax.jit(lambda r, t, i: envs.rollout(env, policy_fn, r, t, i, chunk=policy.horizon, replan=replan,
+                                              max_steps=max_steps, return_frames=False))
+    cache[key] = run.lower(rng, tids_d, iids_d).compile()
+  compiled = cache[key]
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  out = compiled(rng, tids_d, iids_d)
+  success = np.asarray(jax.device_get(out["success"]))                                 # [N] bool
+  wall = time.perf_counter() - t0
+  tasks = []
+  for t in task_list:
+    sel = tids == t
+    # success_by_init: per init state (ids 0..n-1), to check that success does not hinge on the index
+    tasks.append(results_lib.task_row(t, env.task_names[t], instructions[int(np.argmax(sel))], success[sel],
+                                      success_by_init=success[sel].astype(int).tolist()))
+  result = {"benchmark": "mjx", "suite": suite, "perturbation": perturbation, "tasks": tasks,
+            "success_rate": float(success.mean()), "episodes": int(len(success)),
+            "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))}, "decoder": decoder_info(policy),
+            "checkpoint_step": policy.step, "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
+            "compile_time_s": compile_s, "date": datetime.date.today().isoformat()}
+  if out_dir:
+    os.makedirs(out_dir, exist_ok=True)
+    if video:
+      _write_videos(env, policy, task_list, instructions, tids, episodes_per_task, videos_per_task,
+                    seed, replan, max_steps, out_dir)
+    if figure and token_freq is not None:
+      _write_figure(env, policy, tids, iids, instructions, token_freq, out_dir, seed)
+  return result
+
+
+def _write_videos(env, policy, task_list, instructions, tids, per_task, videos_per_task, seed,
+                  replan, max_steps, out_dir):
+  from ddvla_jax import envs
+  from ddvla_jax.envs import video as video_lib
+  n = min(videos_per_task, per_task)
+  sel = np.concatenate([np.where(tids == t)[0][:n] for t in task_list])
+  sub_instr = [instructions[i] for i in sel]
+  fn = policy.policy_fn(sub_instr)
+  out = jax.jit(lambda r: envs.rollout(env, fn, r, jnp.asarray(tids[sel]), jnp.asarray(sel % per_task, jnp.int32),
+                                       chunk=policy.horizon, replan=replan, max_steps=max_steps,
+                                       return_frames=True))(jax.random.key(seed))
+  frames = np.asarray(out["frames"])       # [T, B, V, H, W, 3]
+  success = np.asarray(out["success"])
+  for j, i in enumerate(sel):
+    label = f"{sub_instr[j]} | {'success' if success[j] else 'failure'}"
+    clip = [video_lib.annotate(video_lib.hstack_views(f), label) for f in frames[:, j]]
+    video_lib.write_video(os.path.join(out_dir, f"task{int(tids[i]):02d}_init{int(i % per_task):02d}.mp4"),
+                          np.stack(clip), fps=20)
+
+
+def _write_figure(env, policy, tids, iids, instructions, token_freq, out_dir, seed, num=3):
+  from ddvla_jax import figures
+  sel = np.linspace(0, len(tids) - 1, num).astype(int)
+  state = env.reset(jax.random.key(seed), jnp.asarray(tids[sel]), jnp.asarray(iids[sel]))
+  obs = {"images": np.asarray(state.obs["images"]), "proprio": np.asarray(state.obs["proprio"]),
+         "instruction": [instructions[i] for i in sel]}
+  _, _, trace = policy.infer(obs, jax.random.key(seed), return_trace=True)
+  if trace is None:  # AR decoding has no refinement steps to show
+    return
+  figures.decoding_order_figure(np.asarray(trace["tokens"]), np.asarray(trace["committed"]),
+                                np.asarray(token_freq), policy.horizon, os.path.join(out_dir, "decoding_order.png"),
+                                titles=obs["instruction"])
+
+
+def run(argv: Sequence[str]) -> Dict[str, Any]:
+  """The CLI after flag parsing: evaluates each suite, writes and prints its results; returns {suite: results}."""
+  from ddvla_jax import checkpoints
+  from ddvla_jax.envs.tasks import SUITES
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments {list(argv[1:])}")
+  workdir = eval_flags.WORKDIR.value
+  if not workdir:
+    raise app.UsageError("--workdir=DIR is required")
+  name = eval_flags.SUITE.value or DEFAULT_SUITE
+  suites = SUITES if name == "all" else (name,)
+  for s in suites:
+    if s not in SUITES:
+      raise EvalError(f"unknown suite {s!r}; known: {SUITES} or 'all'")
+  task_ids = eval_flags.parse_task_ids(eval_flags.TASKS.value)
+  policy = CheckpointPolicy(workdir, eval_flags.STEP.value, tuple(eval_flags.decode_overrides().items()))()
+  freq = None
+  if os.path.exists(checkpoints.meta_path(workdir, "token_frequency.json")):
+    freq = np.asarray(checkpoints.read_meta(workdir, "token_frequency.json"))
+  out_root = eval_flags.OUT.value or os.path.join(workdir, "eval")
+  results = {}
+  for s in suites:
+    tag = s + (f"_{_PERTURBATION.value}" if _PERTURBATION.value else "")
+    out_dir, path = eval_flags.output_paths(eval_flags.OUT.value if len(suites) == 1 and eval_flags.OUT.value else
+                                            os.path.join(out_root, f"{tag}_step{policy.step}"))
+    r = evaluate_suite(policy, s, perturbation=_PERTURBATION.value, task_ids=task_ids,
+                       episodes_per_task=eval_flags.EPISODES.value, seed=eval_flags.SEED.value,
+                       replan=eval_flags.REPLAN.value, max_steps=eval_flags.MAX_STEPS.value, out_dir=out_dir,
+                       video=eval_flags.VIDEO.value, videos_per_task=eval_flags.VIDEOS_PER_TASK.value,
+                       figure=_FIGURE.value, token_freq=freq)
+    r["workdir"] = os.path.abspath(workdir)
+    results_lib.write_results(path, r)
+    print(format_table(r))
+    print(f"wrote {path}")
+    results[s] = r
+  if len(suites) > 1:
+    summary = {"suites": results, "success_rate": float(np.mean([r["success_rate"] for r in results.values()]))}
+    path = results_lib.write_results(os.path.join(out_root, f"all_step{policy.step}.json"), summary)
+    print(f"mean success {100 * summary['success_rate']:.1f}% -> {path}")
+  return results
+
+
+def cli_main(argv: Sequence[str]) -> None:
+  """`app.run` main: `run`, with every error as one line on stderr and exit code 2."""
+  from ddvla_jax import checkpoints
+  logging.set_verbosity(logging.WARNING)
+  try:
+    run(argv)
+  except (EvalError, checkpoints.CheckpointError, ValueError, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(2)

@@ -1,0 +1,175 @@
+"""The evaluation package on fakes: results writer, table, shared flags, LIBERO workers that die,
+resume from a partial results file, the policy-server path, the mp4 fallback.
+
+LIBERO itself (~1 s per env step on CPU) is replaced by `_libero_fakes.FakeEnvFactory`,
+which spawned workers build like the real env.
+"""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from _libero_fakes import FakeEnvFactory, FakeTaskEnv
+from ddvla_jax.envs import libero_episodes as episodes_lib
+from ddvla_jax.envs.libero_episodes import Protocol
+from ddvla_jax.evaluation import libero as ev
+from ddvla_jax.evaluation import policies
+from ddvla_jax.evaluation import results as results_lib
+from ddvla_jax.evaluation.results import EvalError
+from ddvla_jax.evaluation.table import format_table
+
+FAKE = dict(num_tasks=3, num_init_states=5, progress=False)
+
+
+def _strip(results):
+  """Episode outcomes without timings (what must not depend on workers, resume or transport)."""
+  return [{k: v for k, v in e.items() if k != "time_s"} for e in results["episode_results"]]
+
+
+def _run(out_dir=None, workers=1, factory=FakeEnvFactory(max_steps=6, success_at=3), seed=0, policy=None, **kw):
+  policy = policy or policies.RandomPolicyFactory(image_size=8, num_views=2, horizon=2)
+  return ev.evaluate(policy, "libero_spatial", tasks=[0, 1], episodes_per_task=2, workers=workers,
+                     results_path=None if out_dir is None else str(out_dir / "results.json"),
+                     protocol=Protocol("libero_spatial", seed=seed),
+                     env_factory=factory, **FAKE, **kw)
+
+
+# ---------------------------------------------------------------- results and table
+def test_results_are_validated_on_write(tmp_path):
+  r = _run()
+  assert [t["successes"] for t in r["tasks"]] == [2, 2] and r["complete"] is True
+  path = str(tmp_path / "r.json")
+  results_lib.write_results(path, r)
+  assert results_lib.read_results(path) == json.loads(json.dumps(r))
+  bad = dict(r, episodes=99)
+  with pytest.raises(EvalError, match="tasks sum"):
+    results_lib.write_results(path, bad)
+  assert json.loads(open(path).read())["episodes"] == 4  # the old file is untouched
+  with pytest.raises(EvalError, match="suite b: results lack keys"):
+    results_lib.write_results(path, {"suites": {"a": r, "b": {}}, "success_rate": 1.0})
+  with pytest.raises(EvalError, match="benchmark"):
+    results_lib.validate_results(dict(r, benchmark="robot"))
+  (tmp_path / "junk.json").write_text("{")
+  with pytest.raises(EvalError, match="not a JSON results file"):
+    results_lib.read_results(str(tmp_path / "junk.json"))
+
+
+def test_one_table_for_both_benchmarks():
+  r = _run()
+  text = format_table(r)
+  assert text.splitlines()[0].startswith("suite libero_spatial  step None")
+  assert "   0    2/2     do task 0" in text and text.splitlines()[-1].startswith(" all   100.0%  (4 episodes")
+  mjx_like = dict(r, benchmark="mjx", suite="goal", perturbation="lang+vision", complete=None)
+  assert format_table(mjx_like).startswith("suite goal / lang+vision  step None")
+  assert "(incomplete)" in format_table(dict(r, complete=False))
+
+
+def test_both_clis_and_train_share_one_flag_set():
+  """Importing every entry point into one process defines each flag once (no DuplicateFlagError)."""
+  import ddvla_jax.eval  # noqa: F401
+  import ddvla_jax.eval_libero  # noqa: F401
+  import ddvla_jax.train  # noqa: F401
+  from absl import flags
+  for name in ("workdir", "step", "suite", "tasks", "seed", "steps", "remask", "decode", "replan", "out",
+               "perturbation", "workers", "policy_server"):
+    assert name in flags.FLAGS, name
+  assert "variant" not in flags.FLAGS and "open_loop_steps" not in flags.FLAGS
+
+
+# ---------------------------------------------------------------- workers, deaths, resume
+def test_dead_worker_is_named_finished_episodes_are_written_and_a_rerun_resumes(tmp_path, capsys):
+  out = tmp_path / "out"
+  reference = _run()
+  killer = FakeEnvFactory(max_steps=6, success_at=3, kill_at=(1, 0), kill_marker=str(tmp_path / "killed"))
+  with pytest.raises(ev.IncompleteRun) as info:
+    _run(out, workers=2, factory=killer)
+  msg = str(info.value)
+  assert "LIBERO worker(s) died: worker" in msg and "exit code -9 (SIGKILL)" in msg and "pid " in msg
+  assert "1 of 4 episodes missing (first: task 1 init state 0)" in msg and "rerun the same command" in msg
+  err = capsys.readouterr().err
+  assert "died with exit code -9 (SIGKILL) while running libero_spatial task 1 init states [0]" in err
+  partial = results_lib.read_results(str(out / "results.json"))
+  assert partial["complete"] is False and partial["missing"] == [[1, 0]] and partial["episodes"] == 3
+  # The rerun runs only the missing episode, and the results equal an uninterrupted run's.
+  resumed = _run(out, factory=killer)
+  assert "resuming" in capsys.readouterr().out
+  assert resumed["complete"] is True and resumed["missing"] == []
+  assert _strip(resumed) == _strip(reference)
+  assert results_lib.read_results(str(out / "results.json"))["episodes"] == 4
+  # Nothing left: a third run runs nothing and keeps the file's results.
+  again = _run(out, factory=FakeEnvFactory(max_steps=1))  # would fail every episode if it ran any
+  assert _strip(again) == _strip(reference)
+
+
+def test_resume_refuses_another_runs_file(tmp_path):
+  out = tmp_path / "out"
+  _run(out)
+  with pytest.raises(EvalError, match=r"another run \(protocol seed=0 there, 1 now\)"):
+    _run(out, seed=1)
+  before = (out / "results.json").read_text()
+  with pytest.raises(EvalError, match=r"another policy \(decoder="):  # checked before any new episode runs
+    ev.evaluate(_ArPolicy(image_size=8, num_views=2, horizon=2), "libero_spatial", tasks=[0, 1],
+                episodes_per_task=3, results_path=str(out / "results.json"), env_factory=FakeEnvFactory(), **FAKE)
+  assert (out / "results.json").read_text() == before
+
+
+class _ArPolicy(policies.RandomPolicy):
+  def info(self):
+    return dict(super().info(), decoder={"decoder": "ar"})
+
+
+def test_worker_exception_is_one_line(tmp_path, capsys):
+  with pytest.raises(RuntimeError, match=r"LIBERO worker \d \(pid \d+\) failed: ValueError: obs\['images'\]"):
+    _run(tmp_path / "o", workers=2, factory=FakeEnvFactory(image_size=4))
+  assert "Traceback" in capsys.readouterr().err  # the worker's whole traceback, for the curious
+
+
+# ---------------------------------------------------------------- policy server
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+  from ddvla_jax.policy import Policy
+  from ddvla_jax.serving.demo import write_random_workdir
+  wd = str(tmp_path_factory.mktemp("eval_wd"))
+  write_random_workdir(wd, "tiny", step=3, instructions=["do task 0", "do task 1", "do task 2"], decode_steps=2,
+                       horizon=2)
+  return Policy.from_checkpoint(wd)
+
+
+def test_server_and_local_policy_give_the_same_episode(tiny_policy, tmp_path):
+  local = policies.LocalPolicy(tiny_policy)
+  server, address = policies.serve_in_thread(tiny_policy, max_batch=1)  # one bucket: one compile
+  try:
+    remote = policies.ServerPolicy(address)
+    assert (remote.image_size, remote.num_views, remote.horizon) == (local.image_size, local.num_views, 2)
+    assert remote.info()["checkpoint_step"] == 3 and remote.info()["decoder"]["steps"] == 2
+    obs = FakeTaskEnv(size=local.image_size).reset(0)
+    obs = dict(obs, proprio=np.linspace(-1, 1, 8, dtype=np.float32), instruction="do task 1")
+    for seed in (0, episodes_lib.query_seed(0, 1, 2, 3)):
+      np.testing.assert_array_equal(remote.act(obs, seed), local.act(obs, seed))
+    with pytest.raises(ValueError, match="images"):
+      remote.act(dict(obs, images=obs["images"][:1]), 0)
+    remote.close()
+    # Spawned workers as clients of this server (policy_in_main's path) = the in-process run.
+    env = FakeEnvFactory(max_steps=5)
+    via_server = ev.evaluate(policies.ServerPolicyFactory(address), "libero_spatial", tasks=[0, 1],
+                             episodes_per_task=1, workers=2, env_factory=env, **FAKE)
+  finally:
+    server.stop_thread()
+  in_process = ev.evaluate(tiny_policy, "libero_spatial", tasks=[0, 1], episodes_per_task=1, env_factory=env, **FAKE)
+  assert _strip(via_server) == _strip(in_process)
+  assert via_server["device"].count("policy server 127.0.0.1:") == 1 and via_server["checkpoint_step"] == 3
+  with pytest.raises(EvalError, match="cannot connect"):
+    policies.ServerPolicy(address, timeout_s=5)
+
+
+# ---------------------------------------------------------------- videos
+def test_mp4_falls_back_to_gif_with_one_note(tmp_path, monkeypatch, capsys):
+  from ddvla_jax.envs import video
+  monkeypatch.setattr(video, "mp4_available", lambda: False)
+  monkeypatch.setattr(video, "_NOTED_NO_MP4", [])
+  frames = np.zeros((3, 2, 8, 8, 3), np.uint8)
+  paths = [episodes_lib.write_episode_video(str(tmp_path / f"ep{i}.mp4"), frames, "do it", True) for i in range(2)]
+  assert [os.path.basename(p) for p in paths] == ["ep0.gif", "ep1.gif"] and all(os.path.exists(p) for p in paths)
+  notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
+  assert len(notes) == 1 and "no ffmpeg backend" in notes[0] and "pip install imageio-ffmpeg" in notes[0]
