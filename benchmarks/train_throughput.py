@@ -18,7 +18,7 @@ tokens: sequence 1 + 2*64 + 1 + 32 + 56 = 218 tokens):
           112 GB)
   --tiny  the `tiny` preset (and a 4-layer variant for "1b") for CPU smoke runs
 
-Model FLOPs per step (`common.llama_forward_flops` / `vit_forward_flops`):
+Model FLOPs per step (`ddvla_jax.flops.llama_forward_flops` / `vit_forward_flops`):
   3 x forward, forward = towers (2 N_vit T_vit + 4 blocks T_vit^2 d per image, both towers, every
   view) + projector + proprio MLP + LLM (2 N_llm S + 4 layers S^2 d) + action head (2 d K L),
   i.e. 6 N tokens + 12 layers seq^2 width per sample for every transformer; only matmuls,
@@ -37,21 +37,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from benchmarks import common  # noqa: E402  (puts the repo root on sys.path, imports ddvla_jax)
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ddvla_jax import sharding  # noqa: E402
-from ddvla_jax import train_step as ts  # noqa: E402
-from ddvla_jax.models import llama as llama_lib  # noqa: E402
-from ddvla_jax.models import vla as vla_lib  # noqa: E402
-from ddvla_jax.tokenizer import ActionTokenizer  # noqa: E402
+from ddvla_jax import benchmarking as bench, flops, hardware, sharding
+from ddvla_jax import train_step as ts
+from ddvla_jax.models import llama as llama_lib
+from ddvla_jax.models import vla as vla_lib
+from ddvla_jax.tokenizer import ActionTokenizer
+from ddvla_jax.weights.random import random_params, tree_size
 
 CONFIGS = ("small", "1b", "7b")
 # Default per-device batch sizes of the default sweep (`--batches` overrides).
@@ -88,8 +84,8 @@ def model_config(name: str, *, tiny: bool = False, remat: bool = False, scan_lay
 def model_flops_per_sample(cfg: vla_lib.VLAConfig) -> float:
   """Model FLOPs of one training sample (forward + backward = 3 x forward)."""
   s, l = cfg.seq_len, cfg.action_len
-  forward = (common.vla_vision_flops(cfg, 1) + common.llama_forward_flops(cfg.llm, 1, s)
-             + common.vla_head_flops(cfg, l))
+  forward = (flops.vla_vision_flops(cfg, 1) + flops.llama_forward_flops(cfg.llm, 1, s)
+             + flops.vla_head_flops(cfg, l))
   return 3.0 * forward
 
 
@@ -110,7 +106,7 @@ def build(cfg: vla_lib.VLAConfig, mesh, seed: int = 0):
   """(state, jitted step): the training state of `ts.create_train_state` (train.py's builder), random params."""
   state, state_sh = ts.create_train_state(
       cfg, ts.OptimizerConfig(weight_decay=0.01), mesh, jax.random.key(seed),
-      init_params=lambda abstract, param_sh: common.random_params(abstract, seed, out_shardings=param_sh))
+      init_params=lambda abstract, param_sh: random_params(abstract, seed, out_shardings=param_sh))
   rep = state_sh.step
   tokenizer = ActionTokenizer.from_stats(-np.ones(cfg.action_dim), np.ones(cfg.action_dim),
                                          num_bins=cfg.num_bins)
@@ -125,17 +121,17 @@ def run_one(name: str, per_device_batch: int, args, mesh, peak) -> dict:
   batch = per_device_batch * n_dev
   row = dict(config=name, per_device_batch=per_device_batch, global_batch=batch, seq_len=cfg.seq_len,
              remat=args.remat, scan_layers=args.scan_layers)
-  common.log(f"{name}: building state (B={batch}, {n_dev} devices)")
+  bench.log(f"{name}: building state (B={batch}, {n_dev} devices)")
   state, step = build(cfg, mesh, args.seed)
-  n_params = common.tree_size(state.params)
-  row.update(params=n_params, llm_params=common.tree_size(state.params["llm"]))
+  n_params = tree_size(state.params)
+  row.update(params=n_params, llm_params=tree_size(state.params["llm"]))
   host = random_batch(cfg, batch, args.seed)
   data = sharding.shard_batch(host, mesh)
   rng = jax.random.key(args.seed)
-  exe = step.lower(state, data, rng).compile(common.smoke_compiler_options(args.tiny))
-  common.log(f"{name}: compiled")
-  xla_flops = common.compiled_flops(exe)
-  mem = common.compiled_memory(exe)
+  exe = step.lower(state, data, rng).compile(bench.smoke_compiler_options(args.tiny))
+  bench.log(f"{name}: compiled")
+  xla_flops = flops.compiled_flops(exe)
+  mem = bench.compiled_memory(exe)
   losses = []
 
   def one(st):
@@ -143,7 +139,7 @@ def run_one(name: str, per_device_batch: int, args, mesh, peak) -> dict:
     losses.append(metrics["loss"])
     return st
 
-  per_step_ms, state = common.time_windows(one, state, steps=args.steps, windows=args.windows, warmup=args.warmup)
+  per_step_ms, state = bench.time_windows(one, state, steps=args.steps, windows=args.windows, warmup=args.warmup)
   loss = float(losses[-1])
   if not np.isfinite(loss):
     raise FloatingPointError(f"non-finite loss {loss} after {len(losses)} steps")
@@ -171,7 +167,7 @@ def markdown(report: dict) -> str:
   head = (f"Train-step throughput on **{report['device_kind']}** x{report['num_devices']} (jax "
           f"{report['jax_version']}, {report['date']}); mesh {report['mesh']}, fp32 params + AdamW, bf16 compute, "
           f"2 views 128x128, {_seq_lens(report)}; peak "
-          f"{common.sci(report['peak_flops'])} FLOP/s per device. MFU = analytic model FLOPs / (step time x peak x devices); "
+          f"{bench.sci(report['peak_flops'])} FLOP/s per device. MFU = analytic model FLOPs / (step time x peak x devices); "
           f"anchors: MaxText Llama-2-7B ~50% on H100, PyTorch FSDP 37-46%, goal >= 45% at 1B.")
   rows = []
   for r in report["results"]:
@@ -182,7 +178,7 @@ def markdown(report: dict) -> str:
     rows.append([r["config"], f"{r['params'] / 1e6:.0f}M", r["global_batch"], r["remat"], r["step_ms"],
                  r["samples_per_s"], r["model_tflops_per_s_per_device"],
                  None if r["mfu"] is None else f"{100 * r['mfu']:.1f}%", r["xla_over_model"], r["loss"]])
-  return head + "\n\n" + common.markdown_table(
+  return head + "\n\n" + bench.markdown_table(
       ["config", "params", "global B", "remat", "step ms", "samples/s", "model TFLOP/s/device", "MFU",
        "XLA/model FLOPs", "loss"], rows)
 
@@ -194,7 +190,7 @@ def _seq_lens(report: dict) -> str:
 
 def parse_args(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  common.add_common_args(ap)
+  bench.add_common_args(ap)
   ap.add_argument("--configs", "--config", dest="configs", default="small,1b",
                   help=f"comma list of {CONFIGS} (default small,1b)")
   ap.add_argument("--batches", "--batch", dest="batches", default=None,
@@ -207,14 +203,14 @@ def parse_args(argv=None):
   ap.add_argument("--scan-layers", action="store_true", help="nn.scan the blocks (faster compile)")
   ap.add_argument("--seed", type=int, default=0)
   args = ap.parse_args(argv)
-  args.configs = common.parse_list(args.configs, str, "configs")
+  args.configs = bench.parse_list(args.configs, str, "configs")
   for c in args.configs:
     if c not in CONFIGS:
       ap.error(f"--configs: {c!r} is not one of {CONFIGS}")
-  args.batches = common.parse_list(args.batches, int, "batches") or None
+  args.batches = bench.parse_list(args.batches, int, "batches") or None
   if args.batches and min(args.batches) < 1:
     ap.error(f"--batches must be positive; got {args.batches}")
-  common.apply_common_args(args, repeats=1, warmup=2, tiny_repeats=1, tiny_warmup=1)
+  bench.apply_common_args(args, repeats=1, warmup=2, tiny_repeats=1, tiny_warmup=1)
   args.steps = args.steps or (3 if args.tiny else 20)
   args.windows = args.windows or (1 if args.tiny else 4)
   return args
@@ -222,12 +218,12 @@ def parse_args(argv=None):
 
 def main(argv=None) -> dict:
   args = parse_args(argv)
-  info = common.device_info()
-  _, peak = common.device_specs(info["device_kind"], args.hbm_bandwidth, args.peak_flops)
+  info = hardware.device_info()
+  _, peak = hardware.device_specs(info["device_kind"], args.hbm_bandwidth, args.peak_flops)
   mesh = sharding.make_mesh(data=-1, fsdp=args.fsdp)
   report = dict(benchmark="train_throughput", **info, peak_flops=peak, tiny=args.tiny,
                 mesh=dict(mesh.shape), xla_flags=os.environ.get("XLA_FLAGS", ""),
-                compiler_options=common.smoke_compiler_options(args.tiny), objective="diffusion",
+                compiler_options=bench.smoke_compiler_options(args.tiny), objective="diffusion",
                 optimizer="adamw (clip 1.0, b2 0.95, wd 0.01)", param_dtype="float32", compute_dtype="bfloat16",
                 flops_formula="3 x forward; forward = sum over transformers of 2 N_matmul tokens + "
                               "4 layers q_len kv_len width (+ projector, proprio MLP, action head)",
@@ -242,10 +238,10 @@ def main(argv=None) -> dict:
         row = run_one(name, b, args, mesh, peak)
       except Exception as e:  # noqa: BLE001  (an OOM at one batch size keeps the other rows)
         row = dict(config=name, per_device_batch=b, global_batch=b * mesh.devices.size, remat=args.remat,
-                   error=common.error_text(e), oom=common.is_oom(e))
+                   error=bench.error_text(e), oom=bench.is_oom(e))
       report["results"].append(row)
-      common.log(" ".join(f"{k}={v}" for k, v in row.items() if k not in ("memory", "step_ms_windows")))
-      common.write_report(report, args.out, args.md, markdown(report))
+      bench.log(" ".join(f"{k}={v}" for k, v in row.items() if k not in ("memory", "step_ms_windows")))
+      bench.write_report(report, args.out, args.md, markdown(report))
   print(markdown(report))
   return report
 

@@ -4,7 +4,9 @@ Layout of a workdir:
 
     workdir/
       meta/                      written once at the start of training
-        config.json              the full training config (ml_collections -> JSON)
+        policy.json              the serving contract (policy_spec.PolicySpec): what Policy, eval
+                                 and the server are built from, with the params and text_tokenizer/
+        config.json              the full training config (ml_collections -> JSON; training only)
         model_config.json        VLAConfig.to_dict()
         action_tokenizer.json    ActionTokenizer.to_dict()
         norm_stats.json          dataset normalization stats (data/stats.py layout)

@@ -102,7 +102,7 @@ def main(argv=None) -> int:
   try:
     generate.suite_names(args.suite)
     policy = Policy.from_checkpoint(args.workdir, step=args.step)
-    size = int(checkpoints.read_meta(args.workdir, "config.json")["data"].get("render_size", 128))
+    size = policy.source_image_size or 128  # the camera side it was trained on (policy spec)
   except (ValueError, FileNotFoundError, checkpoints.CheckpointError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

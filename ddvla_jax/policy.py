@@ -27,10 +27,10 @@ import numpy as np
 from ddvla_jax import decoding
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.normalize import Normalizer
+from ddvla_jax.policy_spec import DECODERS, DecoderSpec, ImageSpec, PolicySpec
 from ddvla_jax.tokenizer import ActionTokenizer
 
 Array = jax.Array
-DECODERS = ("diffusion", "ar")
 
 
 def generate(model: vla_lib.VLA, params, inputs: Dict[str, Array], rng: Array, *,
@@ -287,44 +287,43 @@ class Policy:
       return self.action_tokenizer.detokenize_chunk(tokens)
     return fn
 
+  # ---------------------------------------------------------- the spec
+  @property
+  def spec(self) -> PolicySpec:
+    """This policy's serving contract (what `meta/policy.json` holds)."""
+    return PolicySpec(model=self.config, action_tokenizer=self.action_tokenizer, normalizer=self.normalizer,
+                      decoder=DecoderSpec(kind=self.decoder, attention=self.attention or self.config.attention,
+                                          settings=self.decode_config),
+                      image=ImageSpec(size=self.config.image_size, crop_scale=self.crop_scale,
+                                      source_size=self.source_image_size),
+                      prompt_template=self.prompt_template)
+
+  @classmethod
+  def from_spec(cls, spec: PolicySpec, params, text_tokenizer, step: Optional[int] = None, **overrides) -> "Policy":
+    """A policy from its spec, params and text tokenizer; `overrides` replace fields (e.g. on_bad_prompt)."""
+    kwargs = dict(config=spec.model, action_tokenizer=spec.action_tokenizer, normalizer=spec.normalizer,
+                  decode_config=spec.decoder.settings, decoder=spec.decoder.kind, attention=spec.decoder.attention,
+                  crop_scale=spec.image.crop_scale, source_image_size=spec.image.source_size,
+                  prompt_template=spec.prompt_template, step=step)
+    kwargs.update(overrides)
+    return cls(params=params, text_tokenizer=text_tokenizer, **kwargs)
+
   # ---------------------------------------------------------- checkpoints
   @classmethod
   def from_checkpoint(cls, workdir: str, step: Optional[int] = None, **overrides) -> "Policy":
-    """Loads params and meta from a training workdir (latest complete step by default)."""
-    from ddvla_jax import checkpoints, text
-    import os
-    cfg = checkpoints.read_meta(workdir, "config.json")
-    try:
-      model_config = vla_lib.VLAConfig.from_dict(checkpoints.read_meta(workdir, "model_config.json"))
-    except (TypeError, ValueError, KeyError) as e:
-      raise checkpoints.CheckpointError(f"{workdir}/meta/model_config.json is not a valid VLAConfig: {e}") from e
-    try:
-      tok = ActionTokenizer.from_dict(checkpoints.read_meta(workdir, "action_tokenizer.json"))
-    except (TypeError, ValueError, KeyError) as e:
-      raise checkpoints.CheckpointError(f"{checkpoints.meta_path(workdir, 'action_tokenizer.json')} is not a valid "
-                                        f"action tokenizer: {e}") from e
-    stats = checkpoints.read_meta(workdir, "norm_stats.json")
+    """Params (latest complete step by default) + `meta/policy.json` + the text tokenizer of a
+    training workdir; nothing else is read (see policy_spec.py for workdirs without a spec)."""
+    from ddvla_jax import checkpoints
+    spec = PolicySpec.load(workdir)
     text_tok = checkpoints.load_text_tokenizer(workdir)
     ckpt = checkpoints.Checkpointer(workdir, read_only=True)
     steps = ckpt.all_steps()
     if not steps:
       raise checkpoints.CheckpointError(f"no complete checkpoint in {ckpt.directory}")
     step = max(steps) if step is None else int(step)
-    abstract = jax.eval_shape(lambda: nn.unbox(vla_lib.init_params(model_config, jax.random.key(0))))
+    abstract = jax.eval_shape(lambda: nn.unbox(vla_lib.init_params(spec.model, jax.random.key(0))))
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
     params, _, _ = ckpt.restore(step, abstract)
     ckpt.close()
-    for key in ("model", "decode", "data"):
-      if key not in cfg:
-        raise checkpoints.CheckpointError(f"{workdir}/meta/config.json lacks the {key!r} section")
-    dec = decoding.DecodeConfig.from_dict(cfg["decode"])
-    objective = cfg.get("objective", {}).get("objective", "diffusion")
-    kwargs = dict(decode_config=dec, decoder="ar" if objective == "ar" else "diffusion",
-                  attention=model_config.attention,
-                  crop_scale=float(cfg["data"].get("crop_scale", 1.0)) if cfg["data"].get("augment", False) else 1.0,
-                  prompt_template=cfg["model"].get("prompt_template"), step=step,
-                  source_image_size=int(cfg["data"].get("render_size", 0) or 0))
-    kwargs.update(overrides)
-    return cls(params=params, config=model_config, action_tokenizer=tok, text_tokenizer=text_tok,
-               norm_stats=stats, **kwargs)
+    return cls.from_spec(spec, params, text_tok, step=step, **overrides)

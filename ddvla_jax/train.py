@@ -40,6 +40,7 @@ import numpy as np
 
 from ddvla_jax import checkpoints, decoding, sharding, text, train_step as ts
 from ddvla_jax.models import vla as vla_lib
+from ddvla_jax.policy_spec import PolicySpec
 from ddvla_jax.tokenizer import ActionTokenizer
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file (configs/libero.py[:variant]).",
@@ -364,6 +365,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
     # Once, whole (temp dir + rename): a kill here leaves no meta/ and the next start writes it.
     checkpoints.write_meta_dir(
         workdir, {"config.json": _config_dict(cfg), "model_config.json": model_config.to_dict(),
+                  "policy.json": PolicySpec.from_training(_config_dict(cfg), model_config, action_tok, stats).to_dict(),
                   "action_tokenizer.json": action_tok.to_dict(), "norm_stats.json": stats,
                   "dataset.json": dataset,
                   "token_frequency.json": _token_frequency(source, action_tok).tolist()},

@@ -296,9 +296,9 @@ def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
 
 def test_scripts_use_the_installed_library_not_sys_path():
   """Scripts run as `python benchmarks/x.py` import ddvla_jax as installed; none edits sys.path or
-  keeps its own device table or report writer (train_throughput.py is being moved off common.py)."""
+  keeps its own device table or report writer."""
   for name in sorted(os.listdir(os.path.join(ROOT, "benchmarks"))):
-    if not name.endswith(".py") or name in ("train_throughput.py", "common.py"):
+    if not name.endswith(".py"):
       continue
     text = open(os.path.join(ROOT, "benchmarks", name)).read()
     assert "sys.path" not in text and "from benchmarks" not in text, name

@@ -65,10 +65,9 @@ def _dim_stats(x: np.ndarray, gripper_dims: Sequence[int], mask: Sequence[bool])
 def compute_stats(source, *, filter_noops: bool = False, noop_threshold: float = 1e-4,
                   action_gripper_dims: Sequence[int] = ACTION_GRIPPER_DIMS,
                   state_gripper_dims: Sequence[int] = STATE_GRIPPER_DIMS) -> dict:
-  """Stats over every step of `source` (anything with `len()` and `lowdim(i)`), no-op steps
+  """Stats over every step of `source` (a `data.source.EpisodeSource`), no-op steps
   dropped first when `filter_noops`."""
-  if hasattr(source, "preload_lowdim"):
-    source.preload_lowdim()
+  source.preload_lowdim()  # an `EpisodeSource` (data/source.py)
   actions, states = [], []
   n_traj = 0
   for i in range(len(source)):
@@ -158,7 +157,7 @@ def validate_stats(stats: dict, where: str = "stats") -> dict:
 
 def save_stats(path: str, stats: dict) -> None:
   """Writes stats JSON atomically (temp file + rename), creating parent dirs."""
-  from ddvla_jax.data.rlds import _atomic_write
+  from ddvla_jax.fileio import atomic_write as _atomic_write
   validate_stats(stats)
   _atomic_write(os.fspath(path), lambda f: f.write(json.dumps(stats, indent=1).encode()))
 

@@ -17,6 +17,8 @@ import numpy as np
 
 from ddvla_jax import checkpoints, decoding, text
 from ddvla_jax.models import vla as vla_lib
+from ddvla_jax.normalize import Normalizer
+from ddvla_jax.policy_spec import DecoderSpec, ImageSpec, PolicySpec
 from ddvla_jax.tokenizer import ActionTokenizer
 
 INSTRUCTIONS = ("pick up the red block", "open the drawer", "push the blue bowl left")
@@ -37,9 +39,12 @@ def write_random_workdir(workdir: str, preset: str = "tiny", step: int = 1,
   p = max(cfg.proprio_dim, 1)
   stats = {"proprio": {"q01": [-1.0] * p, "q99": [1.0] * p, "mask": [True] * p}}
   text.BuiltinTextTokenizer.build_for_prompts(list(instructions)).save(checkpoints.meta_path(workdir, "text_tokenizer"))
-  checkpoints.write_meta(workdir, {
-      "config.json": {"model": {}, "decode": decoding.DecodeConfig(steps=decode_steps).to_dict(), "data": {}},
-      "model_config.json": cfg.to_dict(), "action_tokenizer.json": tok.to_dict(), "norm_stats.json": stats})
+  spec = PolicySpec(model=cfg, action_tokenizer=tok,
+                    normalizer=Normalizer.from_stats(stats["proprio"]) if cfg.proprio_dim else None,
+                    decoder=DecoderSpec(attention=cfg.attention, settings=decoding.DecodeConfig(steps=decode_steps)),
+                    image=ImageSpec(size=cfg.image_size))
+  checkpoints.write_meta(workdir, {"policy.json": spec.to_dict(), "model_config.json": cfg.to_dict(),
+                                   "action_tokenizer.json": tok.to_dict(), "norm_stats.json": stats})
   ckpt = checkpoints.Checkpointer(workdir, async_save=False)
   ckpt.save(step, params, {"unused": np.zeros(1, np.float32)}, {"step": step})
   ckpt.close()
