@@ -1,4 +1,4 @@
-"""`python -m ddvla_jax.eval` end to end from a workdir alone, determinism, bad input."""
+"""`python -m ddvla_jax.eval` end to end from a workdir alone, determinism, bad input (in process)."""
 import json
 import os
 import shutil
@@ -25,13 +25,16 @@ def workdir(tmp_path_factory, env_vars):
 
 
 EVAL_ARGS = ("--suite=spatial", "--tasks=0,3", "--episodes_per_task=2", "--max_steps=8", "--seed=3")
+TIMINGS = ("wall_time_s", "compile_time_s", "date")
 
 
 def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, env_vars):
-  out1 = tmp_path / "r1"
+  from ddvla_jax.evaluation import results as results_lib
+  out1, out2 = tmp_path / "r1", tmp_path / "r2"
   p = run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out1}", env=env_vars)
   assert "suite spatial" in p.stdout and "all" in p.stdout
-  r1 = json.loads((out1 / "results.json").read_text())
+  r1 = results_lib.read_results(str(out1 / "results.json"))  # the shared schema, checked again
+  assert r1["benchmark"] == "mjx" and r1["perturbation"] is None
   assert r1["suite"] == "spatial" and r1["episodes"] == 4 and r1["checkpoint_step"] == 4
   assert [t["task_id"] for t in r1["tasks"]] == [0, 3]
   assert all(t["episodes"] == 2 and 0 <= t["successes"] <= 2 for t in r1["tasks"])
@@ -39,16 +42,12 @@ def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, e
   for key in ("seeds", "device", "date", "wall_time_s", "compile_time_s", "success_rate"):
     assert key in r1
   assert (out1 / "decoding_order.png").stat().st_size > 1000
-  # The same seed twice gives the same results; here in-process, from the checkpoint dir alone.
-  from ddvla_jax.evaluation import mjx as eval_lib
-  from ddvla_jax.policy import Policy
-  policy = Policy.from_checkpoint(str(workdir))
-  kw = dict(task_ids=[0, 3], episodes_per_task=2, max_steps=8, seed=3, image_size=32)
-  a = eval_lib.evaluate_suite(policy, "spatial", **kw)
-  b = eval_lib.evaluate_suite(policy, "spatial", **kw)
-  strip = lambda r: {k: v for k, v in r.items() if k not in ("wall_time_s", "compile_time_s")}
-  assert strip(a) == strip(b)
-  assert strip(a)["tasks"] == r1["tasks"]
+  # The same seed again gives the same results. The rerun loads its compiled rollout from the
+  # persistent compilation cache the first run wrote, so it costs a process start, not a compile.
+  run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out2}", "--nofigure", env=env_vars)
+  r2 = results_lib.read_results(str(out2 / "results.json"))
+  strip = lambda r: {k: v for k, v in r.items() if k not in TIMINGS}
+  assert strip(r2) == strip(r1)
 
 
 @pytest.mark.slow
@@ -61,25 +60,36 @@ def test_decoder_flags_reach_the_results(workdir, tmp_path, env_vars):
   assert r["decoder"]["steps"] == 1 and r["decoder"]["remask"] is False and r["decoder"]["ranking"] == "random"
 
 
-def test_eval_bad_input(workdir, tmp_path, env_vars):
+def _cli_error(capsys, *args):
+  """Runs the eval CLI in process (as `python -m ddvla_jax.eval` would, minus the process start);
+  returns its stderr, asserting exit code 2."""
+  from absl import flags
+  from ddvla_jax import eval as eval_cli
+  from ddvla_jax.evaluation import flags as eval_flags
+  try:
+    eval_flags.parse(["eval", *args])
+    with pytest.raises(SystemExit) as info:
+      eval_cli.main(["eval"])
+  finally:
+    flags.FLAGS.unparse_flags()
+  assert info.value.code == 2
+  err = capsys.readouterr().err
+  assert err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
+  return err
+
+
+def test_eval_bad_input(workdir, tmp_path, capsys):
+  # Small runs, so a case that should fail but loads fine ends in seconds, not a 500-episode eval.
+  small = ("--tasks=0", "--episodes_per_task=1", "--max_steps=2", "--nofigure", f"--out={tmp_path / 'out'}")
   empty = tmp_path / "empty"
   empty.mkdir()
-  p = run_module("ddvla_jax.eval", f"--workdir={empty}", "--suite=spatial", check=False, env=env_vars)
-  assert p.returncode == 2 and "not a ddvla_jax training workdir" in p.stderr
-  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", "--suite=kitchen", check=False, env=env_vars)
-  assert p.returncode == 2 and "unknown suite 'kitchen'" in p.stderr
-  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", "--suite=spatial", "--perturbation=rainbow", check=False,
-                 env=env_vars)
-  assert p.returncode == 2 and "rainbow" in p.stderr
-  # A checkpoint whose stored config lacks a section.
+  assert "not a ddvla_jax training workdir" in _cli_error(capsys, f"--workdir={empty}", "--suite=spatial", *small)
+  assert "unknown suite 'kitchen'" in _cli_error(capsys, f"--workdir={workdir}", "--suite=kitchen", *small)
+  err = _cli_error(capsys, f"--workdir={workdir}", "--suite=spatial", "--perturbation=rainbow", *small)
+  assert "unknown perturbation 'rainbow'" in err
+  assert "--tasks=abc" in _cli_error(capsys, f"--workdir={workdir}", "--tasks=abc")
+  # No checkpoints at all (a broken meta/ is Policy.from_checkpoint's to report: tests/test_faults.py).
   broken = tmp_path / "broken"
   shutil.copytree(workdir, broken)
-  cfg = json.loads((broken / "meta" / "config.json").read_text())
-  del cfg["decode"]
-  (broken / "meta" / "config.json").write_text(json.dumps(cfg))
-  p = run_module("ddvla_jax.eval", f"--workdir={broken}", "--suite=spatial", check=False, env=env_vars)
-  assert p.returncode == 2 and "lacks the 'decode' section" in p.stderr
-  # No checkpoints at all.
   shutil.rmtree(broken / "checkpoints")
-  p = run_module("ddvla_jax.eval", f"--workdir={broken}", "--suite=spatial", check=False, env=env_vars)
-  assert p.returncode == 2 and "checkpoints" in p.stderr
+  assert "checkpoints" in _cli_error(capsys, f"--workdir={broken}", "--suite=spatial", *small)

@@ -144,6 +144,19 @@ def _check_same_policy(path: str, prev: Dict[str, Any], info: Dict[str, Any]) ->
                       f"{info.get(key)!r} now); pass another --out or delete it")
 
 
+def _previous_run(path: Optional[str], protocol: Protocol, wanted):
+  """(previous results or None, its episodes among `wanted`, its task metadata) of a results file to resume."""
+  if not path or not os.path.exists(path):
+    return None, [], {}
+  prev = results_lib.read_results(path)
+  _check_resumable(path, prev, protocol)
+  keep = set(wanted)
+  episodes = [e for e in prev.get("episode_results", []) if (e["task_id"], e["init_state"]) in keep]
+  task_meta = {r["task_id"]: {"task_id": r["task_id"], "name": r["name"], "instruction": r["instruction"],
+                              "max_steps": r.get("max_steps")} for r in prev["tasks"]}
+  return prev, episodes, task_meta
+
+
 # ------------------------------------------------------------------ driver
 def evaluate(policy: Any, suite: str, *, tasks: Optional[Sequence[int]] = None, episodes_per_task: int = 50,
              workers: int = 1, results_path: Optional[str] = None, video_dir: Optional[str] = None,
@@ -198,16 +211,7 @@ def evaluate(policy: Any, suite: str, *, tasks: Optional[Sequence[int]] = None, 
 
   path = results_path
   wanted = [(t, e) for t in task_ids for e in range(episodes_per_task)]
-  task_meta: Dict[int, dict] = {}
-  episodes: List[dict] = []
-  prev = None
-  if path and os.path.exists(path):
-    prev = results_lib.read_results(path)
-    _check_resumable(path, prev, protocol)
-    keep = set(wanted)
-    episodes = [e for e in prev.get("episode_results", []) if (e["task_id"], e["init_state"]) in keep]
-    task_meta = {r["task_id"]: {"task_id": r["task_id"], "name": r["name"], "instruction": r["instruction"],
-                                "max_steps": r.get("max_steps")} for r in prev["tasks"]}
+  prev, episodes, task_meta = _previous_run(path, protocol, wanted)
   done = {(e["task_id"], e["init_state"]) for e in episodes}
   todo = [te for te in wanted if te not in done]
   if prev is not None:
@@ -247,11 +251,16 @@ def evaluate(policy: Any, suite: str, *, tasks: Optional[Sequence[int]] = None, 
         on_policy({k: prev.get(k) for k in ("decoder", "checkpoint_step")})
     elif workers == 1:
       pol = policies_lib.as_harness_policy(policy)
-      on_policy(pol.info())
-      envs = libero_episodes.run_units(units, pol, protocol, emit, video_dir=video_dir,
-                                       videos_per_task=videos_per_task, env_factory=env_factory)
-      for env in envs.values():
-        env.close()
+      envs: dict = {}
+      try:
+        on_policy(pol.info())
+        libero_episodes.run_units(units, pol, protocol, emit, video_dir=video_dir, videos_per_task=videos_per_task,
+                                  envs=envs, env_factory=env_factory)
+      finally:
+        for env in envs.values():
+          env.close()
+        if pol is not policy:  # made here (from a factory or a Policy): ours to close
+          pol.close()
     else:
       factory = policy
       if policy_in_main:
