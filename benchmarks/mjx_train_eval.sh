@@ -16,7 +16,7 @@ set -euo pipefail
 OUT=${OUT:-/tmp/mjx_out}; SUITE=${SUITE:-spatial}; CONFIG=${CONFIG:-small}
 WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}
 TRAIN_TIMEOUT=${TRAIN_TIMEOUT:-0}; EVAL_TIMEOUT=${EVAL_TIMEOUT:-0}
-args=(--config=configs/libero.py:$CONFIG --workdir="$WD" --config.data.suite="$SUITE")
+args=(--config=configs/mjx.py:$CONFIG --workdir="$WD" --config.data.suite="$SUITE")
 [ -n "${STEPS:-}" ] && args+=(--config.train.steps="$STEPS" --config.optim.total_steps="$STEPS")
 [ -n "${EPISODES:-}" ] && args+=(--config.data.episodes_per_task="$EPISODES")
 [ -n "${BATCH:-}" ] && args+=(--config.train.batch_size="$BATCH")

@@ -20,7 +20,6 @@ MESH_AXES = ("data", "fsdp", "tensor")
 BATCH_AXES = ("data", "fsdp")
 
 LOGICAL_RULES: Tuple[Tuple[str, Any], ...] = (
-    ("batch", BATCH_AXES),
     ("embed", "fsdp"),
     ("vision_embed", "fsdp"),
     ("embed_in", None),

@@ -26,16 +26,14 @@ FAULTY = os.path.join(REPO, "tests", "_faulty_train.py")
 RUN = ("--config.train.steps=16", "--config.train.save_every=4", "--config.train.log_every=2")
 
 
-@pytest.fixture(scope="module")
-def cache_env(tmp_path_factory):
-  # Subprocesses share compiled executables, so only the first run pays for XLA.
-  return {"JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jax_cache")),
-          "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+@pytest.fixture
+def cache_env(jax_cache_env):
+  return jax_cache_env  # one compilation cache for the test run (tests/conftest.py)
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-  return write_tiny_dataset(tmp_path_factory.mktemp("data"))
+@pytest.fixture
+def dataset(tiny_dataset):
+  return tiny_dataset
 
 
 def _args(workdir, dataset, *extra):
@@ -54,18 +52,12 @@ def _faulty(fault, at, args, cache_env):
                         capture_output=True, text=True, timeout=900)
 
 
-@pytest.fixture(scope="module")
-def base(tmp_path_factory, dataset, cache_env):
-  """A finished reference run, written under umask 002 (so its meta/ modes can be checked)."""
-  wd = tmp_path_factory.mktemp("base") / "wd"
-  old = os.umask(0o002)
-  try:
-    t0 = time.perf_counter()
-    run_module(TRAIN, *_args(wd, dataset, *RUN), env=cache_env)
-    wall = time.perf_counter() - t0
-  finally:
-    os.umask(old)
-  return {"wd": wd, "wall": wall, "data": dataset}
+@pytest.fixture
+def base(tiny_run):
+  """The test run's shared reference run (tests/conftest.py), written under umask 002 (so its
+  meta/ modes can be checked). Read only: `_copy` it first."""
+  assert tuple(tiny_run["flags"]) == RUN
+  return tiny_run
 
 
 def _copy(base, tmp_path, name="wd"):
@@ -210,8 +202,8 @@ def test_a_kill_inside_the_tokenizer_write_leaves_a_workdir_the_next_start_can_u
   assert not (wd / "meta").exists()  # the half-written meta lives in a hidden temp dir
   run_module(TRAIN, *args, env=cache_env)
   assert sorted(os.listdir(wd / "meta")) == ["action_tokenizer.json", "config.json", "dataset.json", "format.json",
-                                             "model_config.json", "norm_stats.json", "text_tokenizer",
-                                             "token_frequency.json"]
+                                             "model_config.json", "norm_stats.json", "policy.json",
+                                             "text_tokenizer", "token_frequency.json"]
   assert not [n for n in os.listdir(wd) if n.startswith(".meta.tmp-")]
   assert _steps(wd) == [1]
 
@@ -219,15 +211,16 @@ def test_a_kill_inside_the_tokenizer_write_leaves_a_workdir_the_next_start_can_u
 def test_a_corrupt_meta_file_is_named_by_train_and_eval(base, tmp_path, cache_env):
   wd = _copy(base, tmp_path)
   tok = wd / "meta" / "text_tokenizer" / "text_tokenizer.json"
-  tok.write_text(tok.read_text()[:40])
-  stats = wd / "meta" / "norm_stats.json"
+  good = tok.read_text()
+  tok.write_text(good[:40])
   procs = [_spawn(["-m", TRAIN, *_args(wd, base_dataset(base), *RUN)], cache_env),
            _spawn(["-m", "ddvla_jax.eval", f"--workdir={wd}", "--suite=spatial"], cache_env)]
   for p in map(_finish, procs):
     _one_line_error(p, "text_tokenizer.json", "corrupt")
-  stats.write_bytes(b"\xff\xfe not json")
+  tok.write_text(good)
+  (wd / "meta" / "policy.json").write_bytes(b"\xff\xfe not json")  # the serving contract eval reads
   p = run_module("ddvla_jax.eval", f"--workdir={wd}", "--suite=spatial", env=cache_env, check=False)
-  _one_line_error(p, "meta/norm_stats.json", "corrupt")
+  _one_line_error(p, "meta/policy.json", "corrupt")
 
 
 # ---------------------------------- 4. metrics appended as logged, no duplicates

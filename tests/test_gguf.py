@@ -497,7 +497,7 @@ def test_smol_training_config_uses_the_files_tokenizer_and_prompt_format(tmp_pat
   from ddvla_jax.models import vla as vla_lib
   monkeypatch.setenv("HOME", str(tmp_path))  # tokenizer_dir's cache goes to a fresh home
   spec = importlib.util.spec_from_file_location(
-      "libero_config", os.path.join(os.path.dirname(__file__), "..", "configs", "libero.py"))
+      "mjx_config", os.path.join(os.path.dirname(__file__), "..", "configs", "mjx.py"))
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   cfg = module.get_config("smol")

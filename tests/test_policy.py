@@ -1,5 +1,4 @@
 """Policy API: every decoder end to end on a tiny random policy, input validation, checkpoints."""
-import flax.linen as nn
 import jax
 import numpy as np
 import pytest
@@ -13,9 +12,9 @@ INSTR = ["pick up the red block", "open the drawer"]
 
 
 @pytest.fixture(scope="module")
-def policy():
+def policy(tiny_vla_params):
   cfg = vla_lib.preset("tiny", horizon=2)
-  params = nn.unbox(vla_lib.init_params(cfg, jax.random.key(0)))
+  params = tiny_vla_params  # tests/conftest.py: made once per test run
   low = np.array([-0.5, -0.5, -0.5, -0.2, -0.2, -0.2, -1.0])
   tok = ActionTokenizer.from_stats(low, -low)
   stats = {"proprio": {"q01": [-1.0] * 8, "q99": [1.0] * 8, "mask": [True] * 8}}

@@ -9,15 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from _fixtures import REPO, run_module, tiny_episodes, write_tiny_dataset
+from _fixtures import REPO, run_module, tiny_episodes
 
 
-def test_mini_config_loss_falls_on_a_fixed_tiny_dataset(tmp_path):
-  data = write_tiny_dataset(tmp_path / "data")
+def test_mini_config_loss_falls_on_a_fixed_tiny_dataset(tmp_path, tiny_dataset):
+  data = tiny_dataset
   wd = tmp_path / "wd"
   # The mini config as shipped, with a short run: 20 steps of 8, the warmup shortened to fit.
   run_module("ddvla_jax.train", f"--config={REPO}/configs/libero.py:mini", f"--workdir={wd}",
-             "--config.data.source=rlds", f"--config.data.rlds_dir={data}", "--config.train.steps=20",
+             f"--config.data.rlds_dir={data}", "--config.train.steps=20",
              "--config.optim.total_steps=20", "--config.optim.warmup_steps=3", "--config.train.batch_size=8",
              "--config.train.log_every=5", "--config.train.save_every=20", "--config.train.async_checkpoints=False")
   rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
@@ -32,11 +32,11 @@ def test_mini_config_loss_falls_on_a_fixed_tiny_dataset(tmp_path):
 def test_small_recipe_at_reduced_width_learns():
   import sys
   sys.path.insert(0, REPO)
-  from configs import libero
+  from configs import mjx
   from ddvla_jax import train_step as ts
   from ddvla_jax.models import vla as vla_lib
   from ddvla_jax.tokenizer import ActionTokenizer
-  c = libero.get_config("small")
+  c = mjx.get_config("small")
   base = vla_lib.preset("small")
   # small's structure (two 128 px towers of patch 16, GQA Llama) at a width a CPU trains in seconds.
   cfg = base.replace(llm=base.llm.replace(hidden_size=64, intermediate_size=128, num_layers=2, num_heads=4,
