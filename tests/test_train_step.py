@@ -24,12 +24,18 @@ def _task(seed=0):
   return prompts, actions
 
 
+@functools.lru_cache(maxsize=None)
+def _init(cfg):
+  """The key-0 init of `cfg`, once per config for the module (each init runs the network)."""
+  return jax.jit(lambda r: nn.unbox(vla_lib.init_params(cfg, r)))(jax.random.key(0))
+
+
 def _setup(objective="diffusion", lr=3e-3, steps=200, attention="prefix_causal_actions_bidirectional"):
   cfg = vla_lib.VLAConfig(llm=llama_lib.LlamaConfig.tiny(), vision=(), num_views=1, proprio_dim=0,
                           horizon=H, max_prompt_len=PROMPT,
                           attention=ts.model_attention(objective, attention))
   model = vla_lib.VLA(cfg)
-  params = nn.unbox(vla_lib.init_params(cfg, jax.random.key(0)))
+  params = jax.tree_util.tree_map(jnp.array, _init(cfg))  # fresh buffers: the step donates its state
   tok = ActionTokenizer.from_stats(-np.ones(7), np.ones(7))
   ocfg = ts.ObjectiveConfig(objective=objective)
   opt = ts.OptimizerConfig(learning_rate=lr, warmup_steps=20, total_steps=steps, b2=0.99)
