@@ -31,7 +31,8 @@ TIMINGS = ("wall_time_s", "compile_time_s", "date")
 def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, env_vars):
   from ddvla_jax.evaluation import results as results_lib
   out1, out2 = tmp_path / "r1", tmp_path / "r2"
-  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out1}", env=env_vars)
+  # --nofigure: the figure costs two more compiles (env reset, traced decode); the slow test draws it.
+  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out1}", "--nofigure", env=env_vars)
   assert "suite spatial" in p.stdout and "all" in p.stdout
   r1 = results_lib.read_results(str(out1 / "results.json"))  # the shared schema, checked again
   assert r1["benchmark"] == "mjx" and r1["perturbation"] is None
@@ -41,9 +42,8 @@ def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, e
   assert r1["decoder"]["steps"] == 12 and r1["decoder"]["remask"] is True
   for key in ("seeds", "device", "date", "wall_time_s", "compile_time_s", "success_rate"):
     assert key in r1
-  assert (out1 / "decoding_order.png").stat().st_size > 1000
   # The same seed again gives the same results. The rerun loads its compiled rollout from the
-  # persistent compilation cache the first run wrote, so it costs a process start, not a compile.
+  # persistent compilation cache the first run wrote (measured: 25 s instead of a 155 s compile).
   run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out2}", "--nofigure", env=env_vars)
   r2 = results_lib.read_results(str(out2 / "results.json"))
   strip = lambda r: {k: v for k, v in r.items() if k not in TIMINGS}
@@ -51,13 +51,13 @@ def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, e
 
 
 @pytest.mark.slow
-def test_decoder_flags_reach_the_results(workdir, tmp_path, env_vars):
+def test_decoder_flags_reach_the_results_and_the_figure(workdir, tmp_path, env_vars):
   out = tmp_path / "r"
   run_module("ddvla_jax.eval", f"--workdir={workdir}", "--suite=goal", "--tasks=1", "--episodes_per_task=1",
-             "--max_steps=4", "--steps=1", "--noremask", "--ranking=random", f"--out={out}", "--nofigure",
-             env=env_vars)
+             "--max_steps=4", "--steps=2", "--noremask", "--ranking=random", f"--out={out}", env=env_vars)
   r = json.loads((out / "results.json").read_text())
-  assert r["decoder"]["steps"] == 1 and r["decoder"]["remask"] is False and r["decoder"]["ranking"] == "random"
+  assert r["decoder"]["steps"] == 2 and r["decoder"]["remask"] is False and r["decoder"]["ranking"] == "random"
+  assert (out / "decoding_order.png").stat().st_size > 1000
 
 
 def _cli_error(capsys, *args):
