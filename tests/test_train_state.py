@@ -104,6 +104,9 @@ def test_train_and_benchmark_build_the_same_state_shardings(mesh, tmp_path, monk
   assert all(_on_mesh(state.opt_state, train_mesh))
   with open(tmp_path / "wd" / "meta" / "model_config.json") as f:
     model_config = vla_lib.VLAConfig.from_dict(json.load(f))
+  from ddvla_jax.policy_spec import PolicySpec  # training writes the serving contract beside it
+  spec = PolicySpec.load(str(tmp_path / "wd"))
+  assert spec.model == model_config and spec.normalizer is not None and spec.decoder.kind == "diffusion"
   _benchmark().build(model_config, train_mesh)
   assert len(built) == 2
   bench_sh = built[1][1]
