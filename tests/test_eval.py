@@ -5,23 +5,19 @@ import shutil
 
 import pytest
 
-from _fixtures import REPO, run_module, write_tiny_dataset
+from _fixtures import run_module
 
 
 @pytest.fixture(scope="module")
-def env_vars(tmp_path_factory):
-  return {"JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jax_cache")),
-          "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+def env_vars(jax_cache_env):
+  return jax_cache_env  # the session's persistent XLA cache (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory, env_vars):
-  data = write_tiny_dataset(tmp_path_factory.mktemp("data"))
-  wd = tmp_path_factory.mktemp("wd")
-  run_module("ddvla_jax.train", f"--config={REPO}/configs/libero.py:tiny", f"--workdir={wd}",
-             "--config.data.source=rlds", f"--config.data.rlds_dir={data}", "--config.train.steps=4",
-             "--config.train.save_every=4", "--config.train.log_every=2", env=env_vars)
-  return wd
+def workdir(tiny_run):
+  """The session's finished tiny run (tests/conftest.py; last checkpoint 16). Read only: every eval
+  here writes to --out, and the broken copy is a copy."""
+  return tiny_run["wd"]
 
 
 EVAL_ARGS = ("--suite=spatial", "--tasks=0,3", "--episodes_per_task=2", "--max_steps=8", "--seed=3")
@@ -36,7 +32,7 @@ def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, e
   assert "suite spatial" in p.stdout and "all" in p.stdout
   r1 = results_lib.read_results(str(out1 / "results.json"))  # the shared schema, checked again
   assert r1["benchmark"] == "mjx" and r1["perturbation"] is None
-  assert r1["suite"] == "spatial" and r1["episodes"] == 4 and r1["checkpoint_step"] == 4
+  assert r1["suite"] == "spatial" and r1["episodes"] == 4 and r1["checkpoint_step"] == 16
   assert [t["task_id"] for t in r1["tasks"]] == [0, 3]
   assert all(t["episodes"] == 2 and 0 <= t["successes"] <= 2 for t in r1["tasks"])
   assert r1["decoder"]["steps"] == 12 and r1["decoder"]["remask"] is True
