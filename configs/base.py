@@ -95,7 +95,7 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.decode.ranking = "max_confidence"
   c.decode.remask = True
   c.decode.eta_max = 0.5
-  c.decode.variant = "design"
+  c.decode.candidates = "tempered"
 
   c.optim = ml_collections.ConfigDict()
   c.optim.learning_rate = 3e-4

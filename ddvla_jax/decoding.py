@@ -3,7 +3,7 @@
 * `decode`: discrete-diffusion decoding with adaptive order and secondary
   re-masking (paper Sec. "Adaptive Decoding and Secondary Re-Masking").
   `steps=1` is one-shot parallel decoding; `ranking="random"` is the
-  random-order baseline; `variant="maskgit"` is the released code's variant.
+  random-order baseline; `candidates="noisy_ranking"` is the released code's rule.
 * `decode_with_prefix`: the same with a prefix KV cache computed once and
   reused by all T action passes.
 * `decode_autoregressive`: left-to-right decoding over L steps with a cache
@@ -13,7 +13,7 @@ The decoders are model-agnostic: they see the model only as `logits_fn`,
 `actions_fn` or `step_fn`. The [MASK] id is `num_classes` (K), one past the
 last action bin.
 
-Decoding step k = 0..T-1 of `decode` (variant "design"):
+Decoding step k = 0..T-1 of `decode` (`candidates="tempered"`, the default):
   1. one pass: p_i = softmax(logits_fn(tokens))_i for every position i;
   2. candidates for masked positions: Gumbel-max samples at temperature
      tau_k = tau0 * (1 - k/T) ("linear") or tau0 ("fixed"); tau = 0 is argmax;
@@ -41,7 +41,7 @@ Freshly sampled tokens are not checked in the step that commits them; the
 check reads the model's re-assessment of a token at a later pass (the paper:
 "another lightweight check on previously committed tokens").
 
-Variant "maskgit" (the released PyTorch code): candidates are sampled at
+`candidates="noisy_ranking"` (the released PyTorch code, MaskGIT's rule): candidates are sampled at
 temperature 1, and the ranking score is log s_i + tau'_k * g_i with Gumbel
 noise g_i and tau'_k = tau0 * (1 - (k+1)/T) ("linear") or tau0 ("fixed");
 s_i is the probability of the sampled candidate ("max_confidence"), the gap
@@ -64,7 +64,10 @@ from ddvla_jax.masking import SCHEDULES, _check_choice
 
 RANKINGS = ("max_confidence", "confidence_gap", "random")
 TEMPERATURES = ("linear", "fixed")
-VARIANTS = ("design", "maskgit")
+# How step 2-3 draw and rank candidates: "tempered" samples at tau_k and ranks by confidence;
+# "noisy_ranking" samples at temperature 1 and ranks by log confidence plus tau_k-scaled Gumbel noise.
+CANDIDATE_RULES = ("tempered", "noisy_ranking")
+_LEGACY_VARIANT = {"design": "tempered", "maskgit": "noisy_ranking"}  # DecodeConfig.variant, before the rename
 # A cosine count U cos(pi/2 t) computed in float64 closer than this to an
 # integer (and not exactly one) cannot be floored with confidence.
 _COS_MARGIN = 1e-9
@@ -89,7 +92,8 @@ class DecodeConfig:
     ranking: "max_confidence", "confidence_gap" or "random".
     remask: secondary re-masking on/off.
     eta_max: re-masking threshold at the end: eta_k = eta_max * k / T.
-    variant: "design" (the rule of docs/design.md, "Decoding") or "maskgit" (the released code).
+    candidates: "tempered" (sample at tau_k, rank by confidence: docs/design.md, "Decoding") or
+      "noisy_ranking" (sample at temperature 1, rank with tau_k-scaled Gumbel noise: the released code).
   """
   steps: int = 12
   schedule: str = "cosine"
@@ -98,7 +102,7 @@ class DecodeConfig:
   ranking: str = "max_confidence"
   remask: bool = True
   eta_max: float = 0.5
-  variant: str = "design"
+  candidates: str = "tempered"
 
   def __post_init__(self):
     _check_positive_int("steps", self.steps)
@@ -113,13 +117,16 @@ class DecodeConfig:
     if isinstance(self.eta_max, bool) or not isinstance(self.eta_max, (int, float)) or \
         not 0.0 <= self.eta_max <= 1.0:
       raise ValueError(f"eta_max must be a float in [0, 1]; got {self.eta_max!r}")
-    _check_choice("variant", self.variant, VARIANTS)
+    _check_choice("candidates", self.candidates, CANDIDATE_RULES)
 
   def to_dict(self) -> Dict[str, Any]:
     return dataclasses.asdict(self)
 
   @classmethod
   def from_dict(cls, d: Mapping[str, Any]) -> "DecodeConfig":
+    if "variant" in d and "candidates" not in d:  # configs and workdirs written before the rename
+      d = {**{k: v for k, v in d.items() if k != "variant"},
+           "candidates": _LEGACY_VARIANT.get(d["variant"], d["variant"])}
     check_keys(cls, d)
     return cls(**d)
 
@@ -281,7 +288,7 @@ def decode(logits_fn: Callable[[jax.Array], jax.Array], rng: jax.Array, *, batch
   counts = jnp.asarray(schedule_counts(config.schedule, T, L))  # [T, L + 1]
   fixed = tokens0 != mask_id                                    # [B, L]
   num_unknown = jnp.sum(~fixed, axis=-1).astype(jnp.int32)      # [B]
-  maskgit = config.variant == "maskgit"
+  maskgit = config.candidates == "noisy_ranking"
 
   def body(k, state):
     tokens, trace = state

@@ -1,6 +1,6 @@
 """Training entry point.
 
-    python -m ddvla_jax.train --config=configs/libero.py[:variant] --workdir=DIR [--config.x=y ...]
+    python -m ddvla_jax.train --config=configs/mjx.py[:PRESET] --workdir=DIR [--config.x=y ...]
 
 Runs the same way on one CPU, one GPU, a multi-GPU host or a multi-host pod
 (`jax.distributed.initialize()` is called when launched as several
@@ -43,7 +43,7 @@ from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.policy_spec import PolicySpec
 from ddvla_jax.tokenizer import ActionTokenizer
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file (configs/libero.py[:variant]).",
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file (configs/mjx.py[:PRESET] or configs/libero.py[:PRESET]).",
                                           lock_config=True)
 
 
@@ -219,7 +219,7 @@ def _config_dict(cfg) -> dict:
 def _check_config(cfg) -> None:
   for section in ("model", "objective", "decode", "optim", "data", "mesh", "train"):
     if section not in cfg:
-      raise TrainingError(f"config lacks the {section!r} section (see configs/libero.py)")
+      raise TrainingError(f"config lacks the {section!r} section (see configs/base.py)")
   if cfg.train.batch_size % jax.process_count():
     raise TrainingError(f"train.batch_size={cfg.train.batch_size} is not divisible by the "
                         f"{jax.process_count()} processes")
@@ -293,7 +293,7 @@ def _params_finite(params) -> bool:
 def _warn_if_too_big_for_cpu(cfg) -> None:
   if jax.default_backend() == "cpu" and cfg.model.preset in ("small", "openvla_7b") and jax.process_index() == 0:
     print(f"note: no accelerator found (jax backend 'cpu'); the {cfg.model.preset!r} config needs a GPU or TPU "
-          f"to train in reasonable time. On a CPU use --config=configs/libero.py:mini (the laptop recipe, "
+          f"to train in reasonable time. On a CPU use --config=configs/mjx.py:mini (the laptop recipe, "
           f"about an hour on 2 cores; see README) or :tiny (a smoke run).", file=sys.stderr, flush=True)
 
 
@@ -317,7 +317,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
     raise TrainingError(f"train.batch_size={cfg.train.batch_size} is not divisible by the data x fsdp mesh "
                         f"size {n_batch_shards}")
   objective = ts.ObjectiveConfig(**cfg.objective.to_dict())
-  decode_cfg = decoding.DecodeConfig(**cfg.decode.to_dict())
+  decode_cfg = decoding.DecodeConfig.from_dict(cfg.decode.to_dict())
   opt_cfg = ts.OptimizerConfig(**{**cfg.optim.to_dict(), "total_steps": cfg.optim.total_steps})
 
   # Data and everything derived from it (stats, tokenizers, prompt table).
@@ -529,7 +529,7 @@ def _parse_flags(argv):
     msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
     bad = [a for a in argv[1:] if a.startswith("--config.") and a[9:].split("=")[0].split(".")[-1] in msg]
     if bad and isinstance(e, (KeyError, AttributeError)):
-      msg = f"{bad[0]}: the config has no key {bad[0][9:].split('=')[0]!r} (see configs/libero.py)"
+      msg = f"{bad[0]}: the config has no key {bad[0][9:].split('=')[0]!r} (see configs/base.py)"
     elif bad:
       msg = f"{bad[0]}: {msg}"
     print(f"error: {msg}", file=sys.stderr)
@@ -543,7 +543,7 @@ def main(argv):
   if len(argv) > 1:
     usage_error(f"unexpected arguments {argv[1:]}")
   if _CONFIG.value is None:
-    usage_error("--config=configs/libero.py[:variant] is required")
+    usage_error("--config=configs/mjx.py[:PRESET] (MJX demos) or configs/libero.py[:PRESET] (LIBERO RLDS) is required")
   if not _WORKDIR.value:
     usage_error("--workdir=DIR is required")
   sharding.maybe_initialize_distributed()

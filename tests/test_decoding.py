@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddvla_jax.decoding import (RANKINGS, VARIANTS, DecodeConfig, decode, decode_autoregressive, decode_order,
+from ddvla_jax.decoding import (CANDIDATE_RULES, RANKINGS, DecodeConfig, decode, decode_autoregressive, decode_order,
                                 decode_with_prefix)
 
 B, L, K = 2, 56, 16
@@ -53,17 +53,17 @@ def test_schedule_formula_and_counts_without_remasking():
   assert np.all(np.where(c, t < K, t == K))
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("candidates", CANDIDATE_RULES)
 @pytest.mark.parametrize("ranking", RANKINGS)
-def test_oracle_recovered_and_everything_filled(variant, ranking):
-  # Row 0: a sharply peaked oracle (argmax, and the maskgit variant's temperature-1
+def test_oracle_recovered_and_everything_filled(candidates, ranking):
+  # Row 0: a sharply peaked oracle (argmax, and the noisy_ranking rule's temperature-1
   # samples, are the target). Row 1: a weakly peaked model, so that re-masking
   # (eta_max = 1) re-opens commits. Both rows must end fully committed.
   target = _target(3)
   sharp = 50.0 * jax.nn.one_hot(target[0], K)
   weak = jax.random.normal(jax.random.key(1), (L, K))
   logits = jnp.stack([sharp, weak])
-  cfg = DecodeConfig(tau0=0.0, ranking=ranking, variant=variant, remask=True, eta_max=1.0)
+  cfg = DecodeConfig(tau0=0.0, ranking=ranking, candidates=candidates, remask=True, eta_max=1.0)
   tokens, trace = _run(lambda t: logits, config=cfg)
   tokens = np.asarray(tokens)
   assert tokens.shape == (B, L) and tokens.dtype == np.int32
@@ -223,12 +223,12 @@ def test_confidence_gap_orders_by_p1_minus_p2():
   assert not np.array_equal(np.argsort(-gap), np.argsort(-mx))
 
 
-def test_maskgit_variant_samples_at_temperature_one():
-  # With tau0 = 0 the design variant is argmax; maskgit still samples candidates at temperature 1.
+def test_noisy_ranking_samples_at_temperature_one():
+  # With tau0 = 0 the tempered rule is argmax; noisy_ranking still samples candidates at temperature 1.
   fn = _noisy_oracle(_target(), scale=0.0, noise=0.5)
   argmax = np.argmax(np.asarray(fn(None)), -1)
   design, _ = _run(fn, config=DecodeConfig(tau0=0.0))
-  maskgit, trace = _run(fn, config=DecodeConfig(tau0=0.0, variant="maskgit", remask=False))
+  maskgit, trace = _run(fn, config=DecodeConfig(tau0=0.0, candidates="noisy_ranking", remask=False))
   np.testing.assert_array_equal(np.asarray(design), argmax)
   assert not np.array_equal(np.asarray(maskgit), argmax)
   assert np.asarray(trace["committed"])[-1].all()
@@ -330,11 +330,11 @@ def test_decode_with_prefix_runs_prefix_once_and_reuses_cache():
 
 
 def test_config_roundtrip_and_validation():
-  cfg = DecodeConfig(steps=4, ranking="random", variant="maskgit", remask=False)
+  cfg = DecodeConfig(steps=4, ranking="random", candidates="noisy_ranking", remask=False)
   assert DecodeConfig.from_dict(cfg.to_dict()) == cfg
   hash(cfg)
   bad = [("steps", 0), ("steps", 2.0), ("schedule", "cosinus"), ("tau0", -1.0), ("temperature", "cosine"),
-         ("ranking", "max"), ("remask", 1), ("eta_max", 1.5), ("variant", "paper")]
+         ("ranking", "max"), ("remask", 1), ("eta_max", 1.5), ("candidates", "paper")]
   for field, value in bad:
     with pytest.raises(ValueError, match=field):
       DecodeConfig(**{field: value})
@@ -462,3 +462,11 @@ def test_schedule_count_regression_and_decode_uses_it():
   committed = np.asarray(trace["committed"]).sum(-1)[:, 0]
   np.testing.assert_array_equal(committed, l - schedule_counts("cosine", 13, l)[:, l])
   assert committed[10] == l - 27
+
+
+def test_decode_config_reads_the_pre_rename_variant_key():
+  """Workdirs and configs written before `candidates` existed said variant=design|maskgit."""
+  assert DecodeConfig.from_dict({"variant": "design"}) == DecodeConfig(candidates="tempered")
+  assert DecodeConfig.from_dict({"steps": 4, "variant": "maskgit"}) == DecodeConfig(steps=4, candidates="noisy_ranking")
+  with pytest.raises(ValueError, match="candidates"):
+    DecodeConfig(candidates="design")

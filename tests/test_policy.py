@@ -31,7 +31,7 @@ def _obs(b=2, views=2, size=48):
 @pytest.mark.parametrize("mode", ["diffusion", "parallel", "random", "ar", "full_bidirectional", "maskgit"])
 def test_every_decoder_gives_a_chunk_in_range(policy, mode):
   changes = {"diffusion": {}, "parallel": {"steps": 1}, "random": {"ranking": "random"}, "ar": {"decoder": "ar"},
-             "full_bidirectional": {}, "maskgit": {"variant": "maskgit"}}[mode]
+             "full_bidirectional": {}, "maskgit": {"candidates": "noisy_ranking"}}[mode]
   p = policy.with_decoding(**changes)
   if mode == "full_bidirectional":
     p = Policy(params=policy.params, config=policy.config.replace(attention="full_bidirectional"),

@@ -1,7 +1,7 @@
 """Builds one MuJoCo model per suite: table, robot, cameras, objects, contact pairs.
 
 Objects are described by small specs so the task layer can read their sizes
-(resting heights, grasp heights) and the vision variant can rescale them
+(resting heights, grasp heights) and the vision perturbation can rescale them
 before the XML is written. Bodies come in three kinds:
   free   - dynamic object with a free joint (graspable / pushable),
   fixed  - static landmark (no joint) whose position is per-env: the env swaps

@@ -5,7 +5,7 @@ same spellings (`_`, absl booleans `--video` / `--novideo`) for the same things:
 
   --workdir --step              the checkpoint (train.py defines the same two flags)
   --suite --tasks --episodes_per_task --seed --max_steps --replan --out --video --videos_per_task
-  --steps --ranking --tau0 --temperature --remask --eta_max --schedule --decoder_variant --decoder
+  --steps --ranking --tau0 --temperature --remask --eta_max --schedule --candidates --decoder
   --decode=FIELD=VALUE          decoder settings (None keeps the checkpoint's)
 """
 from __future__ import annotations
@@ -50,7 +50,7 @@ _DECODER_FLAGS = (  # (DecodeConfig field or "decoder", flag)
     ("remask", flags.DEFINE_bool("remask", None, "Secondary re-masking on/off (--remask / --noremask).")),
     ("eta_max", flags.DEFINE_float("eta_max", None, "Re-masking threshold at the end of decoding.")),
     ("schedule", flags.DEFINE_string("schedule", None, "Decoding mask schedule (cosine, linear, ...).")),
-    ("variant", flags.DEFINE_string("decoder_variant", None, "DecodeConfig.variant (see ddvla_jax/decoding.py).")),
+    ("candidates", flags.DEFINE_string("candidates", None, "DecodeConfig.candidates: tempered | noisy_ranking (see ddvla_jax/decoding.py).")),
     ("decoder", flags.DEFINE_string("decoder", None, "diffusion | ar (default: the training objective's).")),
 )
 DECODE = flags.DEFINE_multi_string("decode", [], "Any decoder setting FIELD=VALUE, repeatable (e.g. steps=1); "
