@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ddvla_jax import benchmarking as bench, flops, hardware, sharding
+from ddvla_jax import benchmarking as bench, flops as flops_lib, hardware, sharding
 from ddvla_jax import train_step as ts
 from ddvla_jax.models import llama as llama_lib
 from ddvla_jax.models import vla as vla_lib
@@ -84,8 +84,8 @@ def model_config(name: str, *, tiny: bool = False, remat: bool = False, scan_lay
 def model_flops_per_sample(cfg: vla_lib.VLAConfig) -> float:
   """Model FLOPs of one training sample (forward + backward = 3 x forward)."""
   s, l = cfg.seq_len, cfg.action_len
-  forward = (flops.vla_vision_flops(cfg, 1) + flops.llama_forward_flops(cfg.llm, 1, s)
-             + flops.vla_head_flops(cfg, l))
+  forward = (flops_lib.vla_vision_flops(cfg, 1) + flops_lib.llama_forward_flops(cfg.llm, 1, s)
+             + flops_lib.vla_head_flops(cfg, l))
   return 3.0 * forward
 
 
@@ -130,7 +130,7 @@ def run_one(name: str, per_device_batch: int, args, mesh, peak) -> dict:
   rng = jax.random.key(args.seed)
   exe = step.lower(state, data, rng).compile(bench.smoke_compiler_options(args.tiny))
   bench.log(f"{name}: compiled")
-  xla_flops = flops.compiled_flops(exe)
+  xla_flops = flops_lib.compiled_flops(exe)
   mem = bench.compiled_memory(exe)
   losses = []
 

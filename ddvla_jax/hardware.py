@@ -31,6 +31,13 @@ def jaxlib_version() -> Optional[str]:
     return None
 
 
+def device_name() -> str:
+  """'platform:device_kind' of the first JAX device, as results files record it, e.g.
+  'gpu:NVIDIA H100 80GB HBM3', 'cpu:cpu'."""
+  d = jax.devices()[0]
+  return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+
+
 def device_info() -> Dict[str, Any]:
   """What ran the benchmark: first device's kind, platform, device count, versions, UTC date."""
   dev = jax.devices()[0]

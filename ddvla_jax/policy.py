@@ -271,14 +271,17 @@ class Policy:
     out += (info,) if return_info else ()
     return out if len(out) > 1 else out[0]
 
-  def policy_fn(self, instructions: Sequence[str]) -> Callable[[Dict[str, Array], Array], Array]:
+  def policy_fn(self, instructions: Sequence[str], params=None) -> Callable[[Dict[str, Array], Array], Array]:
     """A pure `(obs {"images", "proprio"}, rng) -> actions [B, H, 7]` for jitted rollouts.
 
-    Instructions (strings cannot enter jit) are tokenized once here.
+    Instructions (strings cannot enter jit) are tokenized once here. Inside a jitted
+    rollout pass the params in as `params` (the jitted function's argument): closed-over
+    params (the default, `self.params`) become constants of the executable, which
+    embeds every weight in it and makes the compile slow and tied to one checkpoint.
     """
     ids, valid = self.encode_instructions(instructions)
     ids, valid = jnp.asarray(ids), jnp.asarray(valid)
-    params = self.params
+    params = self.params if params is None else params
 
     def fn(obs, rng):
       inputs = self.model_inputs(obs["images"], obs.get("proprio"), ids, valid)

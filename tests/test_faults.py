@@ -98,13 +98,17 @@ def _all_finite(params):
 def _one_line_error(p, *needles, code=2, orbax_async_noise_ok=False):
   """Exit `code`, no traceback, exactly one `error:` line, naming every needle.
 
-  orbax_async_noise_ok: a corrupt checkpoint's other in-flight shard reads can
-  still print their own orbax traceback under load (seen once in a full-suite
-  run on a loaded 2-core machine, not reproducible alone); tolerated only when
-  it is that OUT_OF_RANGE read error, so the one-line message is still checked.
+  orbax_async_noise_ok: when a corrupt checkpoint fails to restore, orbax has already
+  closed the event loop of that restore while its other shard reads are in flight;
+  tensorstore's callback threads then print "Event loop is closed" tracebacks
+  (asyncio call_soon_threadsafe) around the error line, from threads this process does
+  not own. Tolerated only when every traceback is that one, so the one-line message is
+  still checked.
   """
   assert p.returncode == code, f"exit {p.returncode}:\n{p.stderr[-3000:]}"
-  if not (orbax_async_noise_ok and "OUT_OF_RANGE" in p.stderr and "orbax" in p.stderr):
+  tracebacks = p.stderr.count("Traceback (most recent call last)")
+  noise = p.stderr.count("in call_soon_threadsafe")
+  if not (orbax_async_noise_ok and tracebacks == noise):
     assert "Traceback" not in p.stderr, p.stderr[-3000:]
   errors = [l for l in p.stderr.splitlines() if l.startswith("error:")]
   assert len(errors) == 1, p.stderr[-3000:]

@@ -26,9 +26,9 @@ def test_mjx_import_prints_no_optional_backend_noise():
 
 def test_train_refuses_an_unknown_suite(tmp_path):
   sys.path.insert(0, str(REPO))
-  from configs import libero
+  from configs import mjx
   from ddvla_jax import train as train_lib
-  cfg = libero.get_config("tiny")
+  cfg = mjx.get_config("tiny")
   cfg.data.suite = "spatial,kitchen"
   with pytest.raises(train_lib.TrainingError, match="data.suite='spatial,kitchen'"):
     train_lib.resolve_data(cfg)

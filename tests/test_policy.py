@@ -94,3 +94,20 @@ def test_vla_config_dict_round_trip_and_unknown_keys():
     vla_lib.VLAConfig.from_dict({**d, "horizn": 4})
   with pytest.raises(ValueError, match=r"LlamaConfig.from_dict: unknown keys \['hiden_size'\]"):
     vla_lib.VLAConfig.from_dict({**d, "llm": {**d["llm"], "hiden_size": 8}})
+
+
+def test_policy_fn_takes_params_as_an_argument_so_rollouts_do_not_embed_weights(policy):
+  """Jitted rollouts pass the params in: the executable holds no weight constants, and one
+  compile serves any checkpoint of the same shapes (eval of several steps, seeds)."""
+  obs = _obs(size=policy.image_size)
+  obs = {"images": jax.numpy.asarray(obs["images"]), "proprio": jax.numpy.asarray(obs["proprio"])}
+  as_arg = jax.jit(lambda p, o, r: policy.policy_fn(INSTR, params=p)(o, r))
+  closed = jax.jit(lambda o, r: policy.policy_fn(INSTR)(o, r))
+  rng = jax.random.key(0)
+  n_weights = sum(x.size for x in jax.tree_util.tree_leaves(policy.params))
+  text_arg = as_arg.lower(policy.params, obs, rng).as_text()
+  assert len(closed.lower(obs, rng).as_text()) > len(text_arg) + n_weights  # >= 1 char per embedded weight
+  compiled = as_arg.lower(policy.params, obs, rng).compile()
+  np.testing.assert_array_equal(np.asarray(compiled(policy.params, obs, rng)), np.asarray(closed(obs, rng)))
+  other = jax.tree_util.tree_map(lambda x: x * 0.5, policy.params)
+  assert not np.array_equal(np.asarray(compiled(other, obs, rng)), np.asarray(compiled(policy.params, obs, rng)))

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from ddvla_jax._device import device_name
+from ddvla_jax.hardware import device_name
 
 
 def evaluate(suite: str, perturbation: str | None = None, inits: int = 50, tasks=None,

@@ -38,7 +38,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 import numpy as np
 from absl import app, flags
 
-from ddvla_jax._device import device_name
+from ddvla_jax.hardware import device_name
 from ddvla_jax.envs import libero as libero_env
 from ddvla_jax.envs import libero_episodes
 from ddvla_jax.envs.libero_episodes import Protocol

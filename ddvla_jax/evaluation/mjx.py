@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags, logging
 
-from ddvla_jax._device import device_name
+from ddvla_jax.hardware import device_name
 from ddvla_jax.evaluation import DEFAULT_SEED
 from ddvla_jax.evaluation import flags as eval_flags
 from ddvla_jax.evaluation import results as results_lib
@@ -85,14 +85,15 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   key = (id(env), tuple(instructions), replan, max_steps, tids_d.shape, str(getattr(tids_d, "sharding", "")))
   t0 = time.perf_counter()
   if key not in cache:
-    policy_fn = policy.policy_fn(instructions)
-    run = jax.jit(lambda r, t, i: envs.rollout(env, policy_fn, r, t, i, chunk=policy.horizon, replan=replan,
-                                              max_steps=max_steps, return_frames=False))
-    cache[key] = run.lower(rng, tids_d, iids_d).compile()
+    # The params are an argument, not a closed-over constant (see Policy.policy_fn).
+    run = jax.jit(lambda p, r, t, i: envs.rollout(env, policy.policy_fn(instructions, params=p), r, t, i,
+                                                 chunk=policy.horizon, replan=replan, max_steps=max_steps,
+                                                 return_frames=False))
+    cache[key] = run.lower(policy.params, rng, tids_d, iids_d).compile()
   compiled = cache[key]
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
-  out = compiled(rng, tids_d, iids_d)
+  out = compiled(policy.params, rng, tids_d, iids_d)
   success = np.asarray(jax.device_get(out["success"]))                                 # [N] bool
   wall = time.perf_counter() - t0
   tasks = []
@@ -123,10 +124,10 @@ def _write_videos(env, policy, task_list, instructions, tids, per_task, videos_p
   n = min(videos_per_task, per_task)
   sel = np.concatenate([np.where(tids == t)[0][:n] for t in task_list])
   sub_instr = [instructions[i] for i in sel]
-  fn = policy.policy_fn(sub_instr)
-  out = jax.jit(lambda r: envs.rollout(env, fn, r, jnp.asarray(tids[sel]), jnp.asarray(sel % per_task, jnp.int32),
-                                       chunk=policy.horizon, replan=replan, max_steps=max_steps,
-                                       return_frames=True))(jax.random.key(seed))
+  out = jax.jit(lambda p, r: envs.rollout(env, policy.policy_fn(sub_instr, params=p), r, jnp.asarray(tids[sel]),
+                                          jnp.asarray(sel % per_task, jnp.int32), chunk=policy.horizon,
+                                          replan=replan, max_steps=max_steps, return_frames=True))(
+      policy.params, jax.random.key(seed))
   frames = np.asarray(out["frames"])       # [T, B, V, H, W, 3]
   success = np.asarray(out["success"])
   for j, i in enumerate(sel):
