@@ -27,7 +27,7 @@ def test_numpy_and_jax_paths_agree_and_masked_dims_pass_through():
     Normalizer.from_stats({"q01": [0.0], "q99": [1.0]})
 
 
-def test_a_masked_proprio_dim_reaches_the_model_identically_in_training_and_serving():
+def test_a_masked_proprio_dim_reaches_the_model_identically_in_training_and_serving(tiny_vla_params):
   episodes = tiny_episodes(per_task=1, steps=8)
   st = stats_lib.compute_stats(pipeline.as_source(episodes))
   st["proprio"]["mask"] = [True] * 7 + [False]  # e.g. a dim the dataset says to leave raw
@@ -35,7 +35,7 @@ def test_a_masked_proprio_dim_reaches_the_model_identically_in_training_and_serv
   cfg = vla_lib.preset("tiny", num_views=1, horizon=2)
   tok = ActionTokenizer.from_stats(st["action"]["q01"], st["action"]["q99"])
   instr = [INSTRUCTIONS[0]]
-  policy = Policy(params=vla_lib.init_params(cfg, jax.random.key(0)), config=cfg, action_tokenizer=tok,
+  policy = Policy(params=tiny_vla_params, config=cfg, action_tokenizer=tok,
                   text_tokenizer=text.BuiltinTextTokenizer.build_for_prompts(instr), norm_stats=st)
   raw = np.concatenate([e["state"] for e in episodes], 0)
   trained = np.concatenate(ds._proprio, 0)
