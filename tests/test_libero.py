@@ -130,7 +130,7 @@ def test_step_limits_and_instruction_sources():
   assert le.suite_max_steps("libero_goal_task") == 300
   assert le.base_suite("libero_90") == "libero_90"
   for bad in ("libero_100", "spatial", "libero_11"):
-    with pytest.raises(ValueError, match="does not derive"):
+    with pytest.raises(ValueError, match="unknown LIBERO suite"):
       le.suite_max_steps(bad)
   assert le.default_instruction_source("libero_goal_lan") == "bddl"
   assert le.default_instruction_source("libero_10_task") == "bddl"

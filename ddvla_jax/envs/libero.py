@@ -81,7 +81,8 @@ def base_suite(suite: str) -> str:
   for base in sorted(BASE_MAX_STEPS, key=len, reverse=True):
     if suite == base or suite.startswith(base + "_"):
       return base
-  raise ValueError(f"suite={suite!r} does not derive from one of {sorted(BASE_MAX_STEPS)}")
+  raise ValueError(f"unknown LIBERO suite {suite!r}: expected one of {sorted(BASE_MAX_STEPS)} or a LIBERO-PRO "
+                   f"suite named after one of them (e.g. libero_spatial_lan)")
 
 
 def suite_max_steps(suite: str) -> int:
