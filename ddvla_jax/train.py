@@ -32,7 +32,6 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 import ddvla_jax  # noqa: F401  (XLA flag fix-ups before jax starts)
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -362,10 +361,11 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   prompt_ids, prompt_valid = text.encode_prompts(text_tok, iterator.instructions, model_config.max_prompt_len,
                                                  template=cfg.model.prompt_template, on_overflow="error")
   if jax.process_index() == 0 and not resuming:
+    config_dict = _config_dict(cfg)
     # Once, whole (temp dir + rename): a kill here leaves no meta/ and the next start writes it.
     checkpoints.write_meta_dir(
-        workdir, {"config.json": _config_dict(cfg), "model_config.json": model_config.to_dict(),
-                  "policy.json": PolicySpec.from_training(_config_dict(cfg), model_config, action_tok, stats).to_dict(),
+        workdir, {"config.json": config_dict, "model_config.json": model_config.to_dict(),
+                  "policy.json": PolicySpec.from_training(config_dict, model_config, action_tok, stats).to_dict(),
                   "action_tokenizer.json": action_tok.to_dict(), "norm_stats.json": stats,
                   "dataset.json": dataset,
                   "token_frequency.json": _token_frequency(source, action_tok).tolist()},
@@ -378,8 +378,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   if cfg.model.init_from:
     def init_params(abstract, param_sh):
       # Random init first (what the checkpoint lacks stays random), then the loaded weights.
-      params = jax.device_get(jax.jit(lambda r: nn.unbox(vla_lib.init_params(model_config, r)),
-                                      out_shardings=param_sh)(rng))
+      params = jax.device_get(ts.init_sharded_params(model_config, rng, param_sh))
       if cfg.model.init_from.endswith(".gguf"):  # a llama.cpp LLM (e.g. SmolLM2 for the smol preset)
         from ddvla_jax.weights import gguf
         loaded, report = gguf.load_vla_from_gguf(cfg.model.init_from, model_config, params)

@@ -126,6 +126,13 @@ def optimizer_shardings(tx: optax.GradientTransformation, params, param_sharding
                                transform_non_params=lambda _: replicated, is_leaf=masked)
 
 
+def init_sharded_params(model_config, rng: jax.Array, param_shardings):
+  """The flax init of a VLA jitted straight into `param_shardings` (no host or one-device copy)."""
+  import flax.linen as nn
+  from ddvla_jax.models import vla as vla_lib
+  return jax.jit(lambda r: nn.unbox(vla_lib.init_params(model_config, r)), out_shardings=param_shardings)(rng)
+
+
 def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Array, *,
                        init_params: Optional[Callable[[Any, Any], Any]] = None,
                        trainable: Optional[Callable[[Any], Any]] = None) -> Tuple["TrainState", "TrainState"]:
@@ -146,11 +153,10 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
   import flax.linen as nn
   from ddvla_jax import sharding
   from ddvla_jax.models import vla as vla_lib
-  init = lambda r: vla_lib.init_params(model_config, r)
-  boxed = jax.eval_shape(init, rng)
+  boxed = jax.eval_shape(lambda r: vla_lib.init_params(model_config, r), rng)
   param_sh = sharding.param_shardings(boxed, mesh)
   if init_params is None:
-    params = jax.jit(lambda r: nn.unbox(init(r)), out_shardings=param_sh)(rng)
+    params = init_sharded_params(model_config, rng, param_sh)
   else:
     params = jax.device_put(init_params(nn.unbox(boxed), param_sh), param_sh)
   tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))

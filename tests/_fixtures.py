@@ -26,6 +26,15 @@ def tiny_episodes(per_task=2, steps=12, size=32, seed=0):
   return out
 
 
+def load_module(relpath, name=None):
+  """A repository file that is not in a package (benchmarks/*.py, configs/*.py) as a module."""
+  import importlib.util
+  spec = importlib.util.spec_from_file_location(name or relpath.replace("/", "_")[:-3], os.path.join(REPO, relpath))
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
 def write_tiny_dataset(root, **kw):
   from ddvla_jax.data import rlds
   return rlds.write_episodes(str(root), tiny_episodes(**kw), name="tiny_libero", image_size=kw.get("size", 32))

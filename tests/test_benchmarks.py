@@ -5,7 +5,6 @@ analytic FLOP counts have to agree with XLA's own count. The helpers are
 library code (`ddvla_jax.benchmarking`, `flops`, `hardware`, `weights.random`);
 the scripts are loaded from their files, as `python benchmarks/x.py` runs them.
 """
-import importlib.util
 import json
 import math
 import os
@@ -15,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _fixtures import load_module
 from ddvla_jax import benchmarking as bench
 from ddvla_jax import flops, hardware
 from ddvla_jax.models import llama as llama_lib
@@ -25,10 +25,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _script(name):
   """benchmarks/<name>.py as a module (the scripts are not a package)."""
-  spec = importlib.util.spec_from_file_location(f"benchmark_{name}", os.path.join(ROOT, "benchmarks", f"{name}.py"))
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod
+  return load_module(f"benchmarks/{name}.py", f"benchmark_{name}")
 
 
 policy_latency = _script("policy_latency")

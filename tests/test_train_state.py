@@ -1,23 +1,13 @@
 """`train_step.create_train_state`: the one builder of params, optimizer state and shardings."""
-import importlib.util
 import json
-import os
 
 import jax
 import numpy as np
 import pytest
 
-from _fixtures import REPO, write_tiny_dataset
+from _fixtures import load_module, write_tiny_dataset
 from ddvla_jax import sharding, train_step as ts
 from ddvla_jax.models import vla as vla_lib
-
-
-def _benchmark():
-  spec = importlib.util.spec_from_file_location("train_throughput", os.path.join(REPO, "benchmarks",
-                                                                                 "train_throughput.py"))
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod
 
 
 def _on_mesh(tree, mesh):
@@ -89,10 +79,7 @@ def test_train_and_benchmark_build_the_same_state_shardings(mesh, tmp_path, monk
     return out
 
   monkeypatch.setattr(ts, "create_train_state", spy)
-  cfg_mod = importlib.util.spec_from_file_location("libero_cfg", os.path.join(REPO, "configs", "libero.py"))
-  mod = importlib.util.module_from_spec(cfg_mod)
-  cfg_mod.loader.exec_module(mod)
-  cfg = mod.get_config("tiny")
+  cfg = load_module("configs/libero.py").get_config("tiny")
   cfg.data.source = "rlds"
   cfg.data.rlds_dir = write_tiny_dataset(tmp_path / "data")
   cfg.mesh.fsdp = 4
@@ -107,7 +94,7 @@ def test_train_and_benchmark_build_the_same_state_shardings(mesh, tmp_path, monk
   from ddvla_jax.policy_spec import PolicySpec  # training writes the serving contract beside it
   spec = PolicySpec.load(str(tmp_path / "wd"))
   assert spec.model == model_config and spec.normalizer is not None and spec.decoder.kind == "diffusion"
-  _benchmark().build(model_config, train_mesh)
+  load_module("benchmarks/train_throughput.py").build(model_config, train_mesh)
   assert len(built) == 2
   bench_sh = built[1][1]
   same = jax.tree_util.tree_map(lambda a, b: a == b, sh.opt_state, bench_sh.opt_state)
