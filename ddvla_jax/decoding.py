@@ -28,7 +28,11 @@ Decoding step k = 0..T-1 of `decode` (`candidates="tempered"`, the default):
      floor that can land one off;
   5. re-masking (`remask=True`, not on the last step): a position committed
      before step k (not a fixed `init_tokens` entry) whose current probability
-     p_i(a_i) is below eta_k = eta_max * k / T becomes [MASK] again.
+     p_i(a_i) is below eta_k = eta_max * k / T becomes [MASK] again
+     (`remask_scope="earlier"`, the default). `remask_scope="kept"` is the
+     literal reading of the paper's R_t = {i in K_t : s_t,i < eta_t}: every
+     position kept after step 4, this step's commits included, whose max_k p_i
+     is below eta_k.
 
 Re-masking and the count: step 4 never drops a committed position (they
 score +inf), so after step k exactly L - n_k positions are committed before
@@ -67,6 +71,9 @@ TEMPERATURES = ("linear", "fixed")
 # How step 2-3 draw and rank candidates: "tempered" samples at tau_k and ranks by confidence;
 # "noisy_ranking" samples at temperature 1 and ranks by log confidence plus tau_k-scaled Gumbel noise.
 CANDIDATE_RULES = ("tempered", "noisy_ranking")
+# Which committed positions step 5 re-checks: "earlier" (committed before this step, scored by
+# p_i(a_i)) or "kept" (every kept position incl. this step's commits, scored by max_k p_i).
+REMASK_SCOPES = ("earlier", "kept")
 _LEGACY_VARIANT = {"design": "tempered", "maskgit": "noisy_ranking"}  # DecodeConfig.variant, before the rename
 # A cosine count U cos(pi/2 t) computed in float64 closer than this to an
 # integer (and not exactly one) cannot be floored with confidence.
@@ -94,6 +101,7 @@ class DecodeConfig:
     eta_max: re-masking threshold at the end: eta_k = eta_max * k / T.
     candidates: "tempered" (sample at tau_k, rank by confidence: docs/design.md, "Decoding") or
       "noisy_ranking" (sample at temperature 1, rank with tau_k-scaled Gumbel noise: the released code).
+    remask_scope: "earlier" or "kept" (module docstring, step 5).
   """
   steps: int = 12
   schedule: str = "cosine"
@@ -103,6 +111,7 @@ class DecodeConfig:
   remask: bool = True
   eta_max: float = 0.5
   candidates: str = "tempered"
+  remask_scope: str = "earlier"
 
   def __post_init__(self):
     _check_positive_int("steps", self.steps)
@@ -118,6 +127,7 @@ class DecodeConfig:
         not 0.0 <= self.eta_max <= 1.0:
       raise ValueError(f"eta_max must be a float in [0, 1]; got {self.eta_max!r}")
     _check_choice("candidates", self.candidates, CANDIDATE_RULES)
+    _check_choice("remask_scope", self.remask_scope, REMASK_SCOPES)
 
   def to_dict(self) -> Dict[str, Any]:
     return dataclasses.asdict(self)
@@ -274,7 +284,8 @@ def decode(logits_fn: Callable[[jax.Array], jax.Array], rng: jax.Array, *, batch
     tokens `[B, L]` int32 in [0, K) and a trace of `[T, B, L]` arrays after
     each step: "committed" bool, "tokens" int32 (K where masked),
     "confidence" float32 max_k p_i from that step's pass, "score" float32 the
-    ranking score step 4 used (+inf for positions committed before the step).
+    ranking score step 4 used (+inf for positions committed before the step),
+    "remasked" bool the positions step 5 re-masked.
   """
   if not isinstance(config, DecodeConfig):
     raise ValueError(f"config must be a DecodeConfig; got {type(config).__name__}")
@@ -327,20 +338,26 @@ def decode(logits_fn: Callable[[jax.Array], jax.Array], rng: jax.Array, *, batch
     num_keep = jnp.maximum(L - n_masked, jnp.sum(~masked, axis=-1).astype(jnp.int32))
     new_tokens = jnp.where(_keep_top(score, num_keep), cand, mask_id)
 
-    # Step 5: secondary re-masking of earlier commits, never on the last step.
+    # Step 5: secondary re-masking, never on the last step.
+    remask = jnp.zeros((B, L), bool)
     if config.remask:
       eta = config.eta_max * kf / T
-      p_token = jnp.take_along_axis(probs, jnp.minimum(tokens, K - 1)[..., None], axis=-1)[..., 0]
-      remask = (~masked) & (~fixed) & (p_token < eta) & (k < T - 1)
+      if config.remask_scope == "earlier":
+        p_token = jnp.take_along_axis(probs, jnp.minimum(tokens, K - 1)[..., None], axis=-1)[..., 0]
+        remask = (~masked) & (~fixed) & (p_token < eta) & (k < T - 1)
+      else:
+        remask = (new_tokens != mask_id) & (~fixed) & (confidence < eta) & (k < T - 1)
       new_tokens = jnp.where(remask, mask_id, new_tokens)
 
-    step = dict(committed=new_tokens != mask_id, tokens=new_tokens, confidence=confidence, score=score)
+    step = dict(committed=new_tokens != mask_id, tokens=new_tokens, confidence=confidence, score=score,
+                remasked=remask)
     trace = {name: jax.lax.dynamic_update_index_in_dim(trace[name], step[name].astype(trace[name].dtype), k, 0)
              for name in trace}
     return new_tokens, trace
 
   trace0 = dict(committed=jnp.zeros((T, B, L), bool), tokens=jnp.zeros((T, B, L), jnp.int32),
-                confidence=jnp.zeros((T, B, L), jnp.float32), score=jnp.zeros((T, B, L), jnp.float32))
+                confidence=jnp.zeros((T, B, L), jnp.float32), score=jnp.zeros((T, B, L), jnp.float32),
+                remasked=jnp.zeros((T, B, L), bool))
   tokens, trace = jax.lax.fori_loop(0, T, body, (tokens0, trace0))
   return tokens, trace
 

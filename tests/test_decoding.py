@@ -75,7 +75,7 @@ def test_oracle_recovered_and_everything_filled(candidates, ranking):
   assert np.all(committed[:-1, 0] <= committed[1:, 0])       # row 0 never did
   np.testing.assert_array_equal(np.asarray(trace["tokens"])[-1], tokens)
   for name, dtype in (("committed", bool), ("tokens", np.int32), ("confidence", np.float32),
-                      ("score", np.float32)):
+                      ("score", np.float32), ("remasked", bool)):
     assert trace[name].shape == (12, B, L) and trace[name].dtype == dtype
 
 
@@ -470,3 +470,34 @@ def test_decode_config_reads_the_pre_rename_variant_key():
   assert DecodeConfig.from_dict({"steps": 4, "variant": "maskgit"}) == DecodeConfig(steps=4, candidates="noisy_ranking")
   with pytest.raises(ValueError, match="candidates"):
     DecodeConfig(candidates="design")
+
+
+def test_remask_scope_kept_rechecks_this_steps_commits_and_trace_counts_them():
+  # A flat model (max_k p = 1/K = 0.125 everywhere) with eta_max = 1: eta_k = k / 12 exceeds
+  # 0.125 from step 2 on. "earlier" then re-opens the positions committed before the step and
+  # keeps the step's fresh commits; "kept" re-opens the fresh commits too, so nothing stays
+  # committed from step 2 until the last step, which fills every position.
+  l, k = 16, 8
+  flat = lambda tokens: jnp.zeros(tokens.shape + (k,))
+  for scope in ("earlier", "kept"):
+    cfg = DecodeConfig(tau0=0.0, remask=True, eta_max=1.0, remask_scope=scope)
+    tokens, trace = _run(flat, config=cfg, b=1, l=l, k=k)
+    committed, remasked = np.asarray(trace["committed"])[:, 0], np.asarray(trace["remasked"])[:, 0]
+    assert committed[-1].all() and not remasked[-1].any() and not remasked[:2].any()
+    if scope == "earlier":
+      for step in range(2, 11):
+        np.testing.assert_array_equal(remasked[step], committed[step - 1])  # exactly the earlier commits
+        assert committed[step].any() and not (committed[step] & committed[step - 1]).any()
+    else:
+      assert not committed[2:-1].any() and remasked[2:-1].any()
+  # Re-masking off: the trace says no position was re-masked.
+  _, trace = _run(flat, config=DecodeConfig(tau0=0.0, remask=False), b=1, l=l, k=k)
+  assert not np.asarray(trace["remasked"]).any()
+
+
+def test_remask_scope_is_checked_and_old_configs_load():
+  with pytest.raises(ValueError, match="remask_scope"):
+    DecodeConfig(remask_scope="all")
+  old = DecodeConfig().to_dict()
+  del old["remask_scope"]  # a spec written before the option existed
+  assert DecodeConfig.from_dict(old).remask_scope == "earlier"

@@ -56,6 +56,19 @@ def test_decoder_flags_reach_the_results_and_the_figure(workdir, tmp_path, env_v
   assert (out / "decoding_order.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
+def test_remask_scope_and_decode_stats_reach_the_results(workdir, tmp_path, env_vars):
+  out = tmp_path / "r.json"
+  run_module("ddvla_jax.eval", f"--workdir={workdir}", "--suite=goal", "--tasks=0,1", "--episodes_per_task=2",
+             "--max_steps=4", "--remask", "--remask_scope=kept", "--eta_max=1", "--decode_stats", "--nofigure",
+             f"--out={out}", env=env_vars)
+  r = json.loads(out.read_text())
+  assert r["decoder"]["remask_scope"] == "kept"
+  stats = r["decode_stats"]
+  # eta_max = 1 re-opens every kept token whose max_k p < eta_k: an untrained-ish tiny model has many
+  assert stats["chunks"] == 4 and 0 < stats["remasked_per_chunk"] <= stats["remasked_per_chunk_max"]
+
+
 def _cli_error(capsys, *args):
   """Runs the eval CLI in process (as `python -m ddvla_jax.eval` would, minus the process start);
   returns its stderr, asserting exit code 2."""

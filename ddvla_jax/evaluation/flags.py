@@ -5,7 +5,7 @@ same spellings (`_`, absl booleans `--video` / `--novideo`) for the same things:
 
   --workdir --step              the checkpoint (train.py defines the same two flags)
   --suite --tasks --episodes_per_task --seed --max_steps --replan --out --video --videos_per_task
-  --steps --ranking --tau0 --temperature --remask --eta_max --schedule --candidates --decoder
+  --steps --ranking --tau0 --temperature --remask --eta_max --schedule --candidates --remask_scope --decoder
   --decode=FIELD=VALUE          decoder settings (None keeps the checkpoint's)
 """
 from __future__ import annotations
@@ -51,6 +51,8 @@ _DECODER_FLAGS = (  # (DecodeConfig field or "decoder", flag)
     ("eta_max", flags.DEFINE_float("eta_max", None, "Re-masking threshold at the end of decoding.")),
     ("schedule", flags.DEFINE_string("schedule", None, "Decoding mask schedule (cosine, linear, ...).")),
     ("candidates", flags.DEFINE_string("candidates", None, "DecodeConfig.candidates: tempered | noisy_ranking (see ddvla_jax/decoding.py).")),
+    ("remask_scope", flags.DEFINE_string("remask_scope", None, "Positions re-checked by re-masking: earlier | kept "
+                                         "(see ddvla_jax/decoding.py).")),
     ("decoder", flags.DEFINE_string("decoder", None, "diffusion | ar (default: the training objective's).")),
 )
 DECODE = flags.DEFINE_multi_string("decode", [], "Any decoder setting FIELD=VALUE, repeatable (e.g. steps=1); "

@@ -38,6 +38,9 @@ from ddvla_jax.evaluation.table import format_table
 _PERTURBATION = flags.DEFINE_string("perturbation", None, "OOD perturbation of the MJX suite: lang | vision | "
                                     "layout, or a '+'-join (docs/mjx_envs.md).")
 _FIGURE = flags.DEFINE_bool("figure", True, "Write the decoding-order figure.")
+_DECODE_STATS = flags.DEFINE_bool("decode_stats", False, "Also decode the first chunk of every episode once "
+                                  "more with the trace and report re-masked tokens per chunk (results "
+                                  "'decode_stats'; one extra compile).")
 DEFAULT_SUITE = "spatial"
 
 
@@ -45,8 +48,11 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                    task_ids: Optional[Sequence[int]] = None, episodes_per_task: int = 50, seed: int = DEFAULT_SEED,
                    replan: Optional[int] = None, max_steps: Optional[int] = None, image_size: Optional[int] = None,
                    out_dir: Optional[str] = None, video: bool = False, videos_per_task: int = 2,
-                   figure: bool = True, token_freq: Optional[np.ndarray] = None) -> Dict[str, Any]:
+                   figure: bool = True, token_freq: Optional[np.ndarray] = None,
+                   decode_stats: bool = False) -> Dict[str, Any]:
   """Runs every (task, init state) of `suite` in one batch; returns the results dict.
+
+  decode_stats: add `result["decode_stats"]` (`_decode_stats`).
 
   image_size: env render size (default: `policy.source_image_size`, else the model's, at least 32).
   """
@@ -107,6 +113,8 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
             "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))}, "decoder": decoder_info(policy),
             "checkpoint_step": policy.step, "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
             "compile_time_s": compile_s, "date": datetime.date.today().isoformat()}
+  if decode_stats:
+    result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
   if out_dir:
     os.makedirs(out_dir, exist_ok=True)
     if video:
@@ -137,12 +145,30 @@ def _write_videos(env, policy, task_list, instructions, tids, per_task, videos_p
                           np.stack(clip), fps=20)
 
 
+def _first_observations(env, tids, iids, instructions, seed) -> Dict[str, Any]:
+  """The observations at reset of episodes (tids[i], iids[i]), as `Policy.infer` takes them."""
+  state = env.reset(jax.random.key(seed), jnp.asarray(tids), jnp.asarray(iids))
+  return {"images": np.asarray(state.obs["images"]), "proprio": np.asarray(state.obs["proprio"]),
+          "instruction": list(instructions)}
+
+
+def _decode_stats(env, policy, tids, iids, instructions, seed) -> Optional[Dict[str, Any]]:
+  """Re-masked tokens per chunk, on the first chunk of each episode (one batched `infer` with the
+  trace; the rollout itself keeps no trace). None for decoders without refinement steps (AR)."""
+  obs = _first_observations(env, tids, iids, instructions, seed)
+  _, _, trace = policy.infer(obs, jax.random.key(seed), return_trace=True)
+  if trace is None:
+    return None
+  per_chunk = np.asarray(trace["remasked"]).sum(axis=(0, 2))    # [T, B, L] -> [B]
+  return {"remasked_per_chunk": float(per_chunk.mean()), "remasked_per_chunk_max": int(per_chunk.max()),
+          "chunks": int(per_chunk.size), "tokens_per_chunk": int(np.asarray(trace["remasked"]).shape[-1]),
+          "measured_on": "the first chunk of each episode"}
+
+
 def _write_figure(env, policy, tids, iids, instructions, token_freq, out_dir, seed, num=3):
   from ddvla_jax import figures
   sel = np.linspace(0, len(tids) - 1, num).astype(int)
-  state = env.reset(jax.random.key(seed), jnp.asarray(tids[sel]), jnp.asarray(iids[sel]))
-  obs = {"images": np.asarray(state.obs["images"]), "proprio": np.asarray(state.obs["proprio"]),
-         "instruction": [instructions[i] for i in sel]}
+  obs = _first_observations(env, tids[sel], iids[sel], [instructions[i] for i in sel], seed)
   _, _, trace = policy.infer(obs, jax.random.key(seed), return_trace=True)
   if trace is None:  # AR decoding has no refinement steps to show
     return
@@ -180,7 +206,7 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
                        episodes_per_task=eval_flags.EPISODES.value, seed=eval_flags.SEED.value,
                        replan=eval_flags.REPLAN.value, max_steps=eval_flags.MAX_STEPS.value, out_dir=out_dir,
                        video=eval_flags.VIDEO.value, videos_per_task=eval_flags.VIDEOS_PER_TASK.value,
-                       figure=_FIGURE.value, token_freq=freq)
+                       figure=_FIGURE.value, token_freq=freq, decode_stats=_DECODE_STATS.value)
     r["workdir"] = os.path.abspath(workdir)
     results_lib.write_results(path, r)
     print(format_table(r))

@@ -22,3 +22,28 @@ def format_table(result: Dict[str, Any]) -> str:
   lines.append(f"{'all':>4}  {100 * result['success_rate']:6.1f}%  ({result['episodes']} episodes, "
                f"{float(result['wall_time_s']):.1f} s)")
   return "\n".join(lines)
+
+
+def seed_summary(results) -> Dict[str, Any]:
+  """Success over runs that differ only in a seed: {"mean", "std", "min", "max", "n", "episodes", "suite", "device"}.
+
+  `results`: results dicts (one per seed) of the same suite and episode count; std is the
+  population std over seeds (0 for one seed), rates are fractions.
+  """
+  results = list(results)
+  if not results:
+    raise ValueError("seed_summary needs at least one results dict")
+  episodes = {r["episodes"] for r in results}
+  suites = {r["suite"] for r in results}
+  if len(episodes) > 1 or len(suites) > 1:
+    raise ValueError(f"seed_summary: runs differ in suite {sorted(suites)} or episodes {sorted(episodes)}")
+  rates = [float(r["success_rate"]) for r in results]
+  mean = sum(rates) / len(rates)
+  std = (sum((x - mean) ** 2 for x in rates) / len(rates)) ** 0.5
+  return {"mean": mean, "std": std, "min": min(rates), "max": max(rates), "n": len(rates),
+          "episodes": episodes.pop(), "suite": suites.pop(), "device": results[0].get("device", "")}
+
+
+def format_mean_spread(summary: Dict[str, Any]) -> str:
+  """'87.3 ± 2.1' (percent) from `seed_summary`."""
+  return f"{100 * summary['mean']:.1f} ± {100 * summary['std']:.1f}"

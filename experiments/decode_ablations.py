@@ -1,0 +1,166 @@
+"""Decoding ablations on one trained discrete-diffusion checkpoint (issue 16, part 2): no retraining.
+
+    python experiments/decode_ablations.py --workdir=DIR --suite=goal --out=experiments/results/decode_goal
+    python experiments/decode_ablations.py --workdir=DIR --groups=order,steps --seeds=0,1,2 --out=...
+    python experiments/decode_ablations.py --table --out=...      # rebuild ablations.md from the files only
+
+Every (group, setting, seed) is one `python -m ddvla_jax.eval` run with the setting's decoder
+flags and `--seed` (the decoding and rollout seed; the init states are always the seed-0
+tables), written to OUT/GROUP/SETTING/seedS.json. A file that exists and passes the results
+schema is not run again, so a job cut short (a 10-minute GPU call) resumes where it stopped.
+The table (OUT/ablations.md) is built from those files only: mean ± std over the seeds found,
+min-max, the episode count, the tokens re-masked per chunk (the remask group, measured on each
+episode's first chunk), and the paper's LIBERO number beside each row where it has one.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from typing import Dict, List, Sequence, Tuple
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _ROOT not in sys.path:
+  sys.path.insert(0, _ROOT)
+
+from ddvla_jax.evaluation import results as results_lib  # noqa: E402
+from ddvla_jax.evaluation.table import seed_summary, format_mean_spread  # noqa: E402
+
+# group -> [(setting name, eval flags, the paper's number or None)]. The paper's figures are
+# LIBERO-Goal (order, temperature) success in %, single runs; they are context, not targets.
+GROUPS: Dict[str, List[Tuple[str, Tuple[str, ...], float | None]]] = {
+    "order": [("parallel_T1", ("--steps=1",), 95.6), ("random", ("--ranking=random",), 95.8),
+              ("confidence_gap", ("--ranking=confidence_gap",), 96.6),
+              ("max_confidence", ("--ranking=max_confidence",), 96.8)],
+    "temperature": [("argmax", ("--tau0=0",), 96.2), ("fixed_1.0", ("--temperature=fixed", "--tau0=1"), 96.4),
+                    ("linear_decay", ("--temperature=linear", "--tau0=1"), 96.8)],
+    "steps": [(f"T{t}", (f"--steps={t}",), None) for t in (1, 2, 4, 8, 12, 16, 24)],
+    # --decode_stats: each results file also counts the tokens re-masked per chunk
+    "remask": [("off", ("--noremask", "--decode_stats"), None)] +
+              [(f"eta{e}_{scope}", ("--remask", f"--eta_max={e}", f"--remask_scope={scope}", "--decode_stats"), None)
+               for scope in ("earlier", "kept") for e in (0.25, 0.5, 0.75)],
+    "candidates": [("tempered", ("--candidates=tempered",), None),
+                   ("noisy_ranking", ("--candidates=noisy_ranking",), None)],
+}
+# The OOD rows: the order and temperature settings again under an MJX perturbation.
+OOD_GROUPS = ("order", "temperature")
+
+
+def plan(groups: Sequence[str], perturbations: Sequence[str]) -> List[Tuple[str, str, Tuple[str, ...], float | None]]:
+  """[(group label, setting, eval flags, paper)] in run order; OOD groups are labelled GROUP@PERTURBATION."""
+  unknown = [g for g in groups if g not in GROUPS]
+  if unknown:
+    raise SystemExit(f"error: unknown group(s) {unknown}; known: {', '.join(GROUPS)}")
+  rows = [(g, name, fl, paper) for g in groups for name, fl, paper in GROUPS[g]]
+  for p in perturbations:
+    rows += [(f"{g}@{p}", name, fl + (f"--perturbation={p}",), None)
+             for g in OOD_GROUPS if g in groups for name, fl, _ in GROUPS[g]]
+  return rows
+
+
+def result_path(out: str, group: str, setting: str, seed: int) -> str:
+  return os.path.join(out, group, setting, f"seed{seed}.json")
+
+
+def load_valid(path: str):
+  """The results dict at `path`, or None when it is missing or breaks the schema (then it is rerun)."""
+  try:
+    with open(path) as f:
+      r = json.load(f)
+    results_lib.validate(r)
+    return r
+  except (OSError, ValueError):
+    return None
+
+
+def run_all(args) -> int:
+  todo = [(g, s, fl, seed) for g, s, fl, _ in plan(args.groups, args.perturbations) for seed in args.seeds]
+  pending = [t for t in todo if load_valid(result_path(args.out, t[0], t[1], t[3])) is None]
+  print(f"{len(todo)} runs, {len(todo) - len(pending)} already done, {len(pending)} to go", flush=True)
+  env = dict(os.environ)
+  env.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/ddvla_jax/jax_cache"))
+  failed = 0
+  t0 = time.time()
+  for i, (group, setting, fl, seed) in enumerate(pending):
+    path = result_path(args.out, group, setting, seed)
+    cmd = [sys.executable, "-m", "ddvla_jax.eval", f"--workdir={args.workdir}", f"--suite={args.suite}",
+           f"--seed={seed}", f"--out={path}", f"--episodes_per_task={args.episodes_per_task}",
+           *fl, *args.eval_args]
+    if args.step is not None:
+      cmd.append(f"--step={args.step}")
+    eta = "" if i == 0 else f", ~{(time.time() - t0) / i * (len(pending) - i) / 60:.0f} min left"
+    print(f"[{i + 1}/{len(pending)}{eta}] {group}/{setting} seed {seed}", flush=True)
+    rc = subprocess.call(cmd, env=env, cwd=_ROOT)
+    if rc != 0 or load_valid(path) is None:
+      failed += 1
+      print(f"  failed (exit {rc}); rerun the script to retry it", flush=True)
+  write_table(args.out, args.groups, args.perturbations)
+  return 1 if failed else 0
+
+
+def table_rows(out: str, groups: Sequence[str], perturbations: Sequence[str]):
+  """[(group, setting, paper, summary or None)] from the files under `out`."""
+  rows = []
+  for group, setting, _, paper in plan(groups, perturbations):
+    d = os.path.join(out, group, setting)
+    found = sorted(f for f in os.listdir(d) if f.startswith("seed") and f.endswith(".json")) if os.path.isdir(d) else []
+    res = [r for r in (load_valid(os.path.join(d, f)) for f in found) if r is not None]
+    summary = seed_summary(res) if res else None
+    stats = [r["decode_stats"]["remasked_per_chunk"] for r in res if r.get("decode_stats")]
+    if summary is not None and stats:
+      summary["remasked_per_chunk"] = sum(stats) / len(stats)
+    rows.append((group, setting, paper, summary))
+  return rows
+
+
+def write_table(out: str, groups: Sequence[str], perturbations: Sequence[str]) -> str:
+  lines = ["# Decoding ablations", "", "Built by `experiments/decode_ablations.py --table` from the results files "
+           "beside this one: success in %, mean ± std over decoding seeds (min-max), episodes per seed.", ""]
+  current = None
+  for group, setting, paper, s in table_rows(out, groups, perturbations):
+    if group != current:
+      lines += ["", f"## {group}", "", "| setting | success % | min-max | seeds | episodes/seed | re-masked/chunk | "
+                "suite | card | paper (LIBERO) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+      current = group
+    paper_s = f"{paper:.1f}" if paper is not None else ""
+    if s is None:
+      lines.append(f"| {setting} | not run | | 0 | | | | | {paper_s} |")
+    else:
+      remasked = f"{s['remasked_per_chunk']:.2f}" if "remasked_per_chunk" in s else ""
+      lines.append(f"| {setting} | {format_mean_spread(s)} | {100 * s['min']:.1f}-{100 * s['max']:.1f} | {s['n']} | "
+                   f"{s['episodes']} | {remasked} | {s['suite']} | {s['device']} | {paper_s} |")
+  path = os.path.join(out, "ablations.md")
+  os.makedirs(out, exist_ok=True)
+  with open(path, "w") as f:
+    f.write("\n".join(lines) + "\n")
+  print(f"wrote {path}")
+  return path
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--workdir", help="trained discrete-diffusion workdir")
+  p.add_argument("--suite", default="goal", help="MJX suite (the paper's order/temperature rows are LIBERO-Goal)")
+  p.add_argument("--out", required=True)
+  p.add_argument("--groups", default="order,temperature,steps,remask,candidates", type=lambda s: s.split(","))
+  p.add_argument("--perturbations", default="", type=lambda s: [x for x in s.split(",") if x],
+                 help="e.g. lang,vision: the order and temperature rows again under each")
+  p.add_argument("--seeds", default="0,1,2", type=lambda s: [int(x) for x in s.split(",")])
+  p.add_argument("--episodes_per_task", type=int, default=50)
+  p.add_argument("--step", type=int, default=None)
+  p.add_argument("--table", action="store_true", help="only rebuild ablations.md from the files")
+  p.add_argument("eval_args", nargs="*", help="extra flags for ddvla_jax.eval (after --)")
+  args = p.parse_args(argv)
+  if args.table:
+    write_table(args.out, args.groups, args.perturbations)
+    return 0
+  if not args.workdir:
+    p.error("--workdir is required unless --table")
+  return run_all(args)
+
+
+if __name__ == "__main__":
+  sys.exit(main())

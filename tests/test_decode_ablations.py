@@ -1,0 +1,84 @@
+"""experiments/decode_ablations.py: the plan, resuming from valid files, the table built from files."""
+import json
+import os
+import subprocess
+
+import pytest
+
+from _fixtures import load_module
+from ddvla_jax.evaluation.table import format_mean_spread, seed_summary
+
+abl = load_module("experiments/decode_ablations.py")
+
+
+def _result(rate, episodes=10, suite="goal"):
+  k = int(round(rate * episodes))
+  return {"benchmark": "mjx", "suite": suite, "perturbation": None,
+          "tasks": [{"task_id": 0, "name": "t", "instruction": "i", "episodes": episodes, "successes": k,
+                     "success_rate": k / episodes}],
+          "success_rate": k / episodes, "episodes": episodes, "seeds": {}, "decoder": {},
+          "checkpoint_step": 1, "device": "cpu:cpu", "date": "2026-12-15", "wall_time_s": 1.0}
+
+
+def test_seed_summary_mean_std_and_refuses_mixed_runs():
+  s = seed_summary([_result(0.5), _result(0.7), _result(0.9)])
+  assert s["mean"] == pytest.approx(0.7) and s["min"] == 0.5 and s["max"] == 0.9 and s["n"] == 3
+  assert s["std"] == pytest.approx((0.08 / 3) ** 0.5)
+  assert format_mean_spread(s) == "70.0 ± 16.3"
+  with pytest.raises(ValueError, match="differ"):
+    seed_summary([_result(0.5, episodes=10), _result(0.5, episodes=20)])
+  with pytest.raises(ValueError):
+    seed_summary([])
+
+
+def test_plan_names_ood_groups_and_rejects_unknown():
+  rows = abl.plan(["order", "steps"], ["lang"])
+  groups = [r[0] for r in rows]
+  assert groups.count("order") == 4 and groups.count("steps") == 7 and groups.count("order@lang") == 4
+  assert all("--perturbation=lang" in r[2] for r in rows if r[0] == "order@lang")
+  with pytest.raises(SystemExit, match="unknown group"):
+    abl.plan(["nope"], [])
+
+
+def test_run_all_resumes_and_retries_broken_files(tmp_path, monkeypatch):
+  out = str(tmp_path / "out")
+  done = abl.result_path(out, "candidates", "tempered", 0)
+  os.makedirs(os.path.dirname(done))
+  json.dump(_result(0.4), open(done, "w"))
+  broken = abl.result_path(out, "candidates", "noisy_ranking", 0)
+  os.makedirs(os.path.dirname(broken))
+  open(broken, "w").write("{not json")
+  calls = []
+
+  def fake_call(cmd, env, cwd):  # stands in for `python -m ddvla_jax.eval`: writes the --out file
+    calls.append(cmd)
+    path = next(a.split("=", 1)[1] for a in cmd if a.startswith("--out="))
+    json.dump(_result(0.6), open(path, "w"))
+    return 0
+
+  monkeypatch.setattr(subprocess, "call", fake_call)
+  assert abl.main(["--workdir=wd", f"--out={out}", "--groups=candidates", "--seeds=0,1"]) == 0
+  ran = sorted(next(a for a in c if a.startswith("--out=")) for c in calls)
+  assert len(calls) == 3 and not any(done in r for r in ran)  # the valid file is kept, the broken one rerun
+  assert any("--candidates=noisy_ranking" in c for c in calls)
+  table = open(os.path.join(out, "ablations.md")).read()
+  assert "| tempered | 50.0 ± 10.0 | 40.0-60.0 | 2 | 10 |  | goal |" in table
+  assert "| noisy_ranking | 60.0 ± 0.0 |" in table
+
+
+def test_table_reports_remasked_tokens_per_chunk(tmp_path):
+  out = str(tmp_path)
+  for seed, n in ((0, 1.0), (1, 2.0)):
+    path = abl.result_path(out, "remask", "eta0.5_kept", seed)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    json.dump({**_result(0.5), "decode_stats": {"remasked_per_chunk": n}}, open(path, "w"))
+  abl.main(["--table", f"--out={out}", "--groups=remask"])
+  assert "| eta0.5_kept | 50.0 ± 0.0 | 50.0-50.0 | 2 | 10 | 1.50 |" in open(os.path.join(out, "ablations.md")).read()
+  assert all("--decode_stats" in fl for _, _, fl, _ in abl.plan(["remask"], []))
+
+
+def test_table_marks_settings_not_run(tmp_path):
+  out = str(tmp_path)
+  abl.main(["--table", f"--out={out}", "--groups=temperature"])
+  table = open(os.path.join(out, "ablations.md")).read()
+  assert "| argmax | not run | | 0 | | | | | 96.2 |" in table
