@@ -1,7 +1,7 @@
 """Benchmark toolkit: shared CLI flags, latency/throughput timing, compiling, errors, reports.
 
 The scripts in benchmarks/ are thin: they build a workload from the public
-model/policy APIs and use these helpers, `ddvla_jax.flops` (model FLOPs),
+model/policy APIs and use these helpers, `ddvla_jax.perf` (floors), `ddvla_jax.flops` (model FLOPs),
 `ddvla_jax.hardware` (device table and facts) and `ddvla_jax.weights.random`
 (random params). Every script writes one JSON report (plus an optional
 markdown table) through `write_report`, crash-safe after every row.
@@ -11,7 +11,12 @@ markdown table) through `write_report`, crash-safe after every row.
   time_calls(fn, *args)          per-call wall times (each call ended by block_until_ready)
   time_windows(step, carry, ...) throughput of a carried step (one sync per window, not per step)
   summarize_ms(times)            median / p90 / min / max / mean of a list of ms
+  run_all(jobs, threads)         run several zero-arg callables concurrently (compiles overlap)
   compile_all(jobs, threads)     lower+compile several jitted functions concurrently
+  random_vla_params(cfg)         random params of the library's own init shapes (weights.random)
+  latency_policy(cfg, params, v) the shipped `Policy` of a decode variant (perf.VARIANTS), random text
+  measure_variants(...)          latency rows of every variant of one batch: `Policy.infer` end to end
+                                 and/or its jitted device function, each with its floors (perf.py)
   smoke_compiler_options(tiny)   cheaper XLA compile for --tiny CPU runs
   markdown_table(headers, rows)  a GitHub markdown table
   write_report(report, out, md)  JSON (and markdown) writer, safe to call after every row
@@ -161,32 +166,39 @@ def smoke_compiler_options(tiny: bool) -> Optional[Dict[str, Any]]:
   return None
 
 
-def compile_all(jobs: Dict[Any, Tuple[Callable[..., Any], Sequence[Any]]], threads: int = 1,
-                log: Callable[[str], None] = print, compiler_options: Optional[Dict[str, Any]] = None
-                ) -> Dict[Any, Tuple[Any, float, Optional[BaseException]]]:
-  """Lowers and compiles `{name: (jitted_fn, example_args)}`, `threads` at a time.
+def run_all(jobs: Dict[Any, Callable[[], Any]], threads: int = 1, log: Callable[[str], None] = print,
+            what: str = "ran") -> Dict[Any, Tuple[Any, float, Optional[BaseException]]]:
+  """Runs `{name: zero-arg callable}`, `threads` at a time; {name: (result or None, seconds, exception or None)}.
 
   XLA compiles outside the GIL, so threads overlap the compiles of several
-  large variants (tracing stays serial). Returns {name: (compiled or None,
-  seconds, exception or None)} in the order of `jobs`; a failed compile does
-  not stop the others.
+  large programs (tracing stays serial). A failure does not stop the others.
   """
   def one(name):
     t0 = time.perf_counter()
-    fn, args = jobs[name]
     try:
-      compiled = fn.lower(*args).compile(compiler_options)
-      err = None
-    except Exception as e:  # noqa: BLE001  (reported per variant)
-      compiled, err = None, e
+      result, err = jobs[name](), None
+    except Exception as e:  # noqa: BLE001  (reported per job)
+      result, err = None, e
     dt = time.perf_counter() - t0
-    log(f"compiled {name} in {dt:.1f}s" + (f" FAILED: {type(err).__name__}: {str(err)[:300]}" if err else ""))
-    return name, (compiled, dt, err)
+    log(f"{what} {name} in {dt:.1f}s" + (f" FAILED: {type(err).__name__}: {str(err)[:300]}" if err else ""))
+    return name, (result, dt, err)
 
   if threads <= 1 or len(jobs) <= 1:
     return dict(one(n) for n in jobs)
   with concurrent.futures.ThreadPoolExecutor(max_workers=threads) as pool:
     return dict(pool.map(one, list(jobs)))
+
+
+def compile_all(jobs: Dict[Any, Tuple[Callable[..., Any], Sequence[Any]]], threads: int = 1,
+                log: Callable[[str], None] = print, compiler_options: Optional[Dict[str, Any]] = None
+                ) -> Dict[Any, Tuple[Any, float, Optional[BaseException]]]:
+  """Lowers and compiles `{name: (jitted_fn, example_args)}`, `threads` at a time (`run_all`).
+
+  Returns {name: (compiled or None, seconds, exception or None)} in the order of `jobs`.
+  """
+  calls = {name: (lambda fn=fn, args=args: fn.lower(*args).compile(compiler_options))
+           for name, (fn, args) in jobs.items()}
+  return run_all(calls, threads, log, what="compiled")
 
 
 def is_oom(err: BaseException) -> bool:
@@ -247,3 +259,114 @@ def log(msg: str) -> None:
 
 
 _T0 = time.perf_counter()
+
+
+# ----------------------------------------------------------------------------- policy latency
+#
+# The latency benchmarks time the shipped path only: a `Policy` built from a `VLAConfig` and
+# random params of `vla.init_params`'s shapes, timed through `Policy.infer` (end to end: host
+# validation, tokenization, transfers, the jitted function, numpy out) and through the jitted
+# function `Policy.infer` calls (`Policy._infer`: preprocessing + `policy.generate` +
+# detokenization) on device-resident inputs. There is no benchmark-only model code to drift.
+
+def random_vla_params(cfg, seed: int = 0, host: Optional[bool] = None):
+  """Random plain params of `vla.init_params(cfg)`'s tree (shapes from `jax.eval_shape`, values from
+  `weights.random.random_params`: seconds at 7B, drawn on the device in the config's param dtype)."""
+  import flax.linen as nn
+  from ddvla_jax.models import vla as vla_lib
+  from ddvla_jax.weights import random as random_weights
+  abstract = jax.eval_shape(lambda r: nn.unbox(vla_lib.init_params(cfg, r)), jax.random.key(seed))
+  return random_weights.random_params(abstract, seed, host=host)
+
+
+FILLER_TEMPLATE = "{instruction}"  # the latency policies' prompt template: the instruction alone
+
+
+def filler_prompt(max_prompt_len: int):
+  """(builtin word tokenizer, instruction) whose prompt (`FILLER_TEMPLATE`) is exactly
+  `max_prompt_len` words: every prompt slot valid, as in the shapes being timed."""
+  from ddvla_jax import text
+  instruction = " ".join(f"w{i}" for i in range(max_prompt_len))
+  return text.BuiltinTextTokenizer.build([instruction]), instruction
+
+
+def latency_policy(cfg, params, variant: str, steps: int, **decode_changes):
+  """The `Policy` that serves `variant` (perf.VARIANTS) with T = `steps`; `decode_changes` are further
+  `DecodeConfig` fields. Action stats are +-1 (the timing does not depend on them)."""
+  from ddvla_jax import decoding, perf
+  from ddvla_jax.policy import Policy
+  from ddvla_jax.tokenizer import ActionTokenizer
+  d = perf.variant_decoding(variant, steps)
+  tok, _ = filler_prompt(cfg.max_prompt_len)
+  return Policy(params=params, config=cfg, text_tokenizer=tok,
+                action_tokenizer=ActionTokenizer.from_stats(-np.ones(cfg.action_dim), np.ones(cfg.action_dim),
+                                                            num_bins=cfg.num_bins),
+                decode_config=decoding.DecodeConfig(steps=d["steps"], **decode_changes), decoder=d["decoder"],
+                attention=d["attention"], prompt_template=FILLER_TEMPLATE, on_bad_prompt="error")
+
+
+def random_observation(cfg, batch: int, seed: int = 1) -> Dict[str, Any]:
+  """`Policy.infer` observation of `batch` rows (numpy): uint8 images at the model's size
+  (1x1 for a model without towers), proprio in [-1, 1], the filler instruction."""
+  gen = np.random.default_rng(seed)
+  s = max(cfg.image_size, 1)
+  obs = {"images": gen.integers(0, 256, (batch, cfg.num_views, s, s, 3), dtype=np.uint8),
+         "instruction": [filler_prompt(cfg.max_prompt_len)[1]] * batch}
+  if cfg.proprio_dim:
+    obs["proprio"] = gen.uniform(-1.0, 1.0, (batch, cfg.proprio_dim)).astype(np.float32)
+  return obs
+
+
+def device_call(policy, obs: Dict[str, Any], rng):
+  """(the jitted function `Policy.infer` calls, its device-resident arguments for `obs`)."""
+  import jax.numpy as jnp
+  ids, valid = policy.encode_instructions(obs["instruction"])
+  proprio = jnp.asarray(obs["proprio"]) if policy.config.proprio_dim else None
+  return policy._infer, (policy.params, jnp.asarray(obs["images"]), proprio, jnp.asarray(ids),
+                         jnp.asarray(valid), rng)
+
+
+def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: int, *, repeats: int, warmup: int,
+                     bandwidth: Optional[float], peak: Optional[float], end_to_end: bool = True,
+                     threads: int = 1, seed: int = 1, log: Callable[[str], None] = print,
+                     decode_changes: Optional[Dict[str, Any]] = None):
+  """Yields one row per variant for `batch` rows: timings, floors (`perf.chunk_floors` on the served
+  params) and ratios, or `error` (e.g. OOM) without stopping the others.
+
+  Every variant's policy is compiled first, `threads` at a time (its first call). Then per variant:
+  `device_ms_*`, the jitted function on device-resident inputs; with `end_to_end`, `ms_*`, the
+  whole `Policy.infer` (otherwise `ms_*` are the device numbers). Ratios are of `ms_median`.
+  """
+  from ddvla_jax import perf
+  obs = random_observation(cfg, batch, seed)
+  rng = jax.random.key(seed)
+  policies = {v: latency_policy(cfg, params, v, steps, **(decode_changes or {})) for v in variants}
+  calls = {v: device_call(p, obs, rng) for v, p in policies.items()}
+  warm = run_all({v: (lambda fn=fn, args=args: jax.block_until_ready(fn(*args))) for v, (fn, args) in calls.items()},
+                 threads, log, what="compiled + first call")
+  for v in variants:
+    policy = policies[v]
+    fn, args = calls[v]
+    row = dict(variant=v, batch=batch, prefix_len=cfg.prefix_len, first_call_s=round(warm[v][1], 2))
+    row.update(perf.chunk_floors(cfg, v, batch, steps, perf.read_bytes(policy.params), bandwidth, peak))
+    err = warm[v][2]
+    if err is None:
+      try:
+        times, (_, tokens, _) = time_calls(fn, *args, repeats=repeats, warmup=warmup)
+        tokens = np.asarray(tokens)
+        if tokens.shape != (batch, cfg.action_len) or tokens.min() < 0 or tokens.max() >= cfg.num_bins:
+          raise AssertionError(f"tokens of shape {tokens.shape} range [{tokens.min()}, {tokens.max()}]; "
+                               f"expected ({batch}, {cfg.action_len}) in [0, {cfg.num_bins})")
+        device = summarize_ms(times)
+        row.update({"device_" + k: x for k, x in device.items() if k != "runs"})
+        stats = device
+        if end_to_end:
+          stats = summarize_ms(time_calls(lambda: policy.infer(obs, rng), repeats=repeats, warmup=1)[0])
+        row.update(stats, ms_per_sample=round(stats["ms_median"] / batch, 3), **perf.ratios(stats["ms_median"], row))
+        row["tokens"] = tokens[0].tolist()  # row 0, so formats (quantized weights) can be compared
+      except Exception as e:  # noqa: BLE001  (e.g. OOM at a large batch: keep the other rows)
+        err = e
+    if err is not None:
+      row["error"] = error_text(err)
+    del calls[v], policies[v]  # free the executable before the next variant's timing
+    yield row

@@ -16,8 +16,9 @@ import pytest
 
 from _fixtures import load_module
 from ddvla_jax import benchmarking as bench
-from ddvla_jax import flops, hardware
+from ddvla_jax import flops, hardware, perf
 from ddvla_jax.models import llama as llama_lib
+from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.weights import random as random_weights
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -29,6 +30,7 @@ def _script(name):
 
 
 policy_latency = _script("policy_latency")
+decode_latency = _script("decode_latency")
 train_throughput = _script("train_throughput")
 
 
@@ -41,35 +43,95 @@ def _positive(x):
 def test_policy_latency_tiny_report(tmp_path):
   out, md = tmp_path / "p.json", tmp_path / "p.md"
   policy_latency.main(["--tiny", "--out", str(out), "--md", str(md), "--hbm-bandwidth", "1e11",
-                       "--peak-flops", "1e12", "--repeats", "2", "--compile-threads", "2"])
+                       "--peak-flops", "1e12", "--repeats", "2", "--compile-threads", "2",
+                       "--variants", "dd_cache,ar"])  # decode_latency's test runs all four (no towers: faster)
   r = json.loads(out.read_text())
-  for key in ("device_kind", "jax_version", "date", "platform", "shapes", "param_bytes", "paper", "hbm_bandwidth"):
+  for key in ("device_kind", "jax_version", "date", "platform", "shapes", "param_bytes", "paper", "hbm_bandwidth",
+              "timed", "card_floors"):
     assert key in r, key
   assert r["device_kind"] == jax.devices()[0].device_kind
   assert r["hbm_bandwidth"] == 1e11 and r["peak_flops"] == 1e12
   assert r["shapes"]["action_len"] == 56 and r["shapes"]["prompt_len"] == 20
   assert r["paper"]["discrete_diffusion_vla_T12_ms"] == 68.8 and r["paper"]["openvla_ar_kv_cache_ms"] == 136.2
+  assert {row["card"] for row in r["card_floors"]["2"]} == set(perf.CARDS)
   pb = r["param_bytes"]
   assert pb["vision_once"] > 0 and pb["llm_per_pass"] > 0
   assert pb["vision_once"] + pb["llm_per_pass"] <= pb["total"]
   rows = {row["variant"]: row for row in r["results"]}
-  assert set(rows) == set(policy_latency.VARIANTS)
-  expected_passes = {"dd_cache": 13, "dd_full": 12, "parallel": 2, "ar": 57}
+  assert set(rows) == {"dd_cache", "ar"}
+  expected_passes = {"dd_cache": 13, "ar": 57}
   for name, row in rows.items():
     assert "error" not in row, row
     assert row["llm_passes"] == expected_passes[name]
     assert row["batch"] == 2 and row["views"] == 2 and row["runs"] == 2
-    for key in ("ms_median", "ms_p90", "ms_per_sample", "weight_read_floor_ms", "roofline_floor_ms", "model_gflops",
-                "paper_ms"):
+    for key in ("ms_median", "ms_p90", "device_ms_median", "ms_per_sample", "weight_read_floor_ms",
+                "roofline_floor_ms", "floor_ms", "x_floor", "x_weight_read", "model_gflops", "paper_ms"):
       assert _positive(row[key]), (name, key, row[key])
     assert row["ms_min"] <= row["ms_median"] <= row["ms_p90"] <= row["ms_max"]
-    assert row["roofline_floor_ms"] >= row["weight_read_floor_ms"]
+    assert row["roofline_floor_ms"] >= row["weight_read_floor_ms"] and row["floor"] == "roofline"
+    assert row["x_floor"] == pytest.approx(row["ms_median"] / row["floor_ms"], rel=1e-2)
     floor = (pb["vision_once"] + row["llm_passes"] * pb["llm_per_pass"]) / 1e11 * 1e3
     assert row["weight_read_floor_ms"] == pytest.approx(floor, rel=1e-3, abs=1e-3)  # rounded to us
-  # Full recompute does more work than the cached decoder with the same T.
-  assert rows["dd_full"]["model_gflops"] > rows["dd_cache"]["model_gflops"]
   table = md.read_text()
-  assert "cpu" in table and table.count("\n| ") >= 5 and "prefix KV cache" in table
+  assert "cpu" in table and table.count("\n| ") >= 3 and "prefix KV cache" in table and "x floor" in table
+
+
+def test_decode_latency_tiny_report(tmp_path):
+  """benchmarks/decode_latency.py runs every variant at a tiny shape on CPU; --append adds rows."""
+  out, md = tmp_path / "decode.json", tmp_path / "decode.md"
+  common = ["--tiny", "--out", str(out), "--md", str(md), "--hbm-bandwidth", "1e11", "--peak-flops", "1e12",
+            "--repeats", "2", "--compile-threads", "2"]
+  decode_latency.main(common + ["--variants", "dd_cache,parallel,ar"])
+  report = decode_latency.main(common + ["--variants", "dd_full", "--append"])
+  assert json.loads(out.read_text())["results"] == json.loads(json.dumps(report["results"]))
+  rows = {r["variant"]: r for r in report["results"]}
+  assert set(rows) == set(perf.VARIANTS) and report["prefix_len"] == 12 and report["action_len"] == 14
+  assert report["layouts"]["separate"]["param_bytes"]["vision_once"] == 0  # decode only: no towers
+  for r in rows.values():
+    assert "error" not in r, r
+    assert r["llm_passes"] == len(perf.llm_passes(r["variant"], 12, 14, 12)) and r["layout"] == "separate"
+    assert all(_positive(r[k]) for k in ("ms_median", "floor_ms", "x_floor", "x_weight_read")), r
+  assert "exact prefix KV cache" in md.read_text() and "x floor" in md.read_text()
+  with pytest.raises(SystemExit):
+    decode_latency.main(common[:-4] + ["--variants", "dd_cache", "--append", "--prefix-len", "10"])
+
+
+@pytest.mark.parametrize("towers", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_the_timed_function_is_the_library_policy(towers):
+  """What `benchmarking.measure_variants` (both latency scripts) times is `Policy.infer`'s function:
+  its tokens equal those of a `Policy` built here from the library alone, and the first diffusion
+  pass's confidences equal a full `VLA` forward on all-[MASK] actions. Without towers (decode_latency's
+  model) in the default suite, with them (policy_latency's) in the slow one."""
+  from ddvla_jax import decoding
+  from ddvla_jax.policy import Policy
+  from ddvla_jax.tokenizer import ActionTokenizer
+  cfg = vla_lib.preset("tiny", horizon=2)  # fp32: exact comparisons
+  if not towers:
+    cfg = cfg.replace(vision=(), num_views=1, proprio_dim=0)
+  params = bench.random_vla_params(cfg, 0)
+  (row,) = bench.measure_variants(cfg, params, ["dd_cache"], 2, 12, repeats=1, warmup=0, bandwidth=1e11,
+                                  peak=1e12, end_to_end=False, seed=3, log=lambda m: None)
+  obs = bench.random_observation(cfg, 2, seed=3)
+  tok, instruction = bench.filler_prompt(cfg.max_prompt_len)
+  assert len(tok.encode(instruction)) == cfg.max_prompt_len
+  p = Policy(params=params, config=cfg, action_tokenizer=ActionTokenizer.from_stats(-np.ones(7), np.ones(7)),
+             text_tokenizer=tok, prompt_template="{instruction}", decode_config=decoding.DecodeConfig(steps=12))
+  _, tokens, trace = p.infer(obs, jax.random.key(3), return_trace=True)
+  assert tokens[0].tolist() == row["tokens"]
+  inputs = p.model_inputs(jnp.asarray(obs["images"]), obs.get("proprio"), *p.encode_instructions(obs["instruction"]))
+  args = [inputs[k] for k in ("images", "view_valid", "proprio", "prompt_ids", "prompt_valid")]
+  logits = vla_lib.VLA(cfg).apply({"params": params}, *args, jnp.full((2, cfg.action_len), cfg.num_bins))
+  np.testing.assert_allclose(trace["confidence"][0], jax.nn.softmax(logits).max(-1), rtol=1e-4)
+
+
+def test_latency_scripts_have_no_model_code():
+  """The latency scripts only pick shapes: no model, mask, cache or decode loop of their own."""
+  for name in ("decode_latency", "policy_latency"):
+    text = open(os.path.join(ROOT, "benchmarks", f"{name}.py")).read()
+    assert "bench.measure_variants(" in text and "bench.random_vla_params(" in text, name
+    for banned in (".apply(", "Llama(", "init_cache", "attention_mask", "decoding.", "policy.generate(",
+                   "jax.jit("):
+      assert banned not in text, (name, banned)
 
 
 def test_train_throughput_tiny_report(tmp_path):
@@ -183,18 +245,20 @@ def test_compile_all_reports_failures():
 
 @pytest.mark.slow
 def test_full_size_policy_variants_trace_at_openvla_7b_shapes():
-  """Every variant traces at the real shapes (no memory, no compile): catches shape bugs off-GPU."""
+  """Every variant's timed function traces at the real shapes (no memory, no compile): catches shape
+  bugs off-GPU."""
   import flax.linen as nn
   from ddvla_jax.models import vla as vla_lib
   for views in (1, 2):
     cfg = policy_latency.model_config(tiny=False, num_views=views, prompt_len=20)
     abstract = jax.eval_shape(lambda r: nn.unbox(vla_lib.init_params(cfg, r)), jax.random.key(0))
     assert 7.4e9 < random_weights.tree_size(abstract) < 7.7e9 and all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(abstract))
-    inputs = jax.eval_shape(lambda: policy_latency.random_inputs(cfg, 8))
     assert cfg.prefix_len == 1 + 256 * views + 1 + 20 and cfg.action_len == 56
+    obs = bench.random_observation(cfg, 8)
     for variant in policy_latency.VARIANTS:
-      out = jax.eval_shape(policy_latency.make_policy_fn(cfg, variant, 12), abstract, *inputs, jax.random.key(0))
-      assert out.shape == (8, 56) and out.dtype == jnp.int32, variant
+      fn, args = bench.device_call(bench.latency_policy(cfg, abstract, variant, 12), obs, jax.random.key(0))
+      _, tokens, _ = jax.eval_shape(fn, *args)
+      assert tokens.shape == (8, 56) and tokens.dtype == jnp.int32, variant
 
 
 @pytest.mark.slow
@@ -219,25 +283,6 @@ def test_full_size_train_step_traces_and_flops_are_close_to_6nd(name):
   new_state, metrics = jax.eval_shape(step, state, batch, jax.random.key(0))
   assert jax.tree.structure(new_state.params) == jax.tree.structure(abstract)
   assert metrics["loss"].shape == ()
-
-
-def test_decode_latency_tiny_report(tmp_path):
-  """benchmarks/decode_latency.py runs every variant at a tiny shape on CPU and reports all rows."""
-  import json
-  import subprocess
-  import sys
-  out = tmp_path / "decode.json"
-  env = dict(os.environ, JAX_PLATFORMS="cpu")
-  env.pop("XLA_FLAGS", None)
-  subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "decode_latency.py"), "--tiny", "--out", str(out),
-                  "--md", str(tmp_path / "decode.md")], check=True, env=env, capture_output=True, timeout=600)
-  report = json.loads(out.read_text())
-  rows = report["results"] if isinstance(report, dict) and "results" in report else report
-  variants = {r["variant"] for r in rows}
-  assert {"a", "b", "c", "d"} <= variants
-  for r in rows:
-    assert r["ms_median"] > 0 and r["passes"] >= 1
-  assert "(a) diffusion T=12" in (tmp_path / "decode.md").read_text()
 
 
 @pytest.mark.slow
@@ -274,18 +319,17 @@ def _gpu_suite(part, tmp_path):
 def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
   r, _ = _gpu_suite("nonsense", tmp_path)
   assert r.returncode == 2 and "unknown part nonsense" in r.stdout
-  r, calls = _gpu_suite("decode", tmp_path)
-  assert r.returncode == 0, r.stderr
-  assert [c.split()[0] for c in calls] == ["benchmarks/decode_latency.py"] * 2
-  assert all("--compile-cache" in c for c in calls)  # set in the shared latency clause
-  (tmp_path / "calls.txt").unlink()
-  r, calls = _gpu_suite("policy", tmp_path)
-  assert [c.split()[0] for c in calls] == ["benchmarks/policy_latency.py", "benchmarks/train_throughput.py"]
-  (tmp_path / "calls.txt").unlink()
-  r, calls = _gpu_suite("latency", tmp_path)
-  assert [c.split()[0] for c in calls] == ["benchmarks/decode_latency.py"] * 2 + [
-      "benchmarks/policy_latency.py", "benchmarks/train_throughput.py"]
-  (tmp_path / "calls.txt").unlink()
+  parts = {"decode": ["decode_latency"], "decode_batch": ["decode_latency"] * 2,
+           "decode_extra": ["decode_latency"] * 2, "policy": ["policy_latency"], "train": ["train_throughput"]}
+  parts["latency"] = parts["decode"] + parts["decode_batch"] + parts["decode_extra"] + parts["policy"]
+  for part, scripts in parts.items():
+    r, calls = _gpu_suite(part, tmp_path)
+    assert r.returncode == 0, (part, r.stderr)
+    assert [c.split()[0] for c in calls] == [f"benchmarks/{x}.py" for x in scripts], part
+    # The decode parts add rows to one report; every latency step uses the compile cache.
+    assert all("--append" in c and "decode_latency.json" in c for c in calls if "decode_latency" in c), part
+    assert all("--compile-cache" in c for c in calls if "latency" in c), part
+    (tmp_path / "calls.txt").unlink()
   r, calls = _gpu_suite("env", tmp_path)
   assert [c.split()[0] for c in calls] == ["benchmarks/env_throughput.py"] * 3
   assert "--env-render on" in calls[0] and "--env-render off" in calls[1] and "--mode render" in calls[2]
