@@ -16,7 +16,10 @@ Variants (`perf.VARIANTS`):
 
 Weights: random N(0, 0.02) bf16 of the library init's shapes
 (`benchmarking.random_vla_params`), `--layouts fused` for the fused QKV and
-gate/up layout. Every row carries its floors (`ddvla_jax.perf`: weight read,
+gate/up layout, served as `--weights native,int8,fp8,bf16` (`DecodeConfig.weights`,
+ddvla_jax/quantize.py: weight-only int8 / fp8 with per-channel scales; the
+floors use the served bytes). `--logits-error` adds the action-logit error of
+each non-native format (`benchmarking.logits_error`). Every row carries its floors (`ddvla_jax.perf`: weight read,
 compute, roofline = `floor_ms`) and the ratios `x_floor`, `x_weight_read`;
 the report header has the floors of H100 and H200 for every measured
 variant. Timing: the median of `--repeats` calls after `--warmup`, each ended
@@ -34,10 +37,11 @@ import argparse
 import json
 import os
 
+import jax
 import jax.numpy as jnp
 
 from ddvla_jax import benchmarking as bench
-from ddvla_jax import hardware, perf
+from ddvla_jax import hardware, perf, quantize
 from ddvla_jax.models import vla as vla_lib
 
 LAYOUTS = ("separate", "fused")
@@ -61,6 +65,11 @@ def parse_args(argv=None):
   ap.add_argument("--horizon", type=int, default=None, help="action chunk H (L = 7 H), default 8 (tiny: 2)")
   ap.add_argument("--steps", type=int, default=12)
   ap.add_argument("--layouts", default="separate", help=f"comma list of {LAYOUTS}")
+  ap.add_argument("--weights", default="native",
+                  help=f"comma list of serving weight formats {quantize.WEIGHT_FORMATS} (DecodeConfig.weights)")
+  ap.add_argument("--logits-error", action="store_true",
+                  help="also report the action-logit error of every non-native --weights format against "
+                       "the native params (one VLA forward at B=1; --variants may then be empty)")
   ap.add_argument("--compile-threads", type=int, default=3, help="variants compiled concurrently")
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--append", action="store_true",
@@ -70,8 +79,11 @@ def parse_args(argv=None):
     ap.error("--out is required")
   args.variants = bench.parse_list(args.variants, str, "variants")
   bad = [v for v in args.variants if v not in perf.VARIANTS]
-  if bad:
-    ap.error(f"--variants: {bad} not in {perf.VARIANTS}")
+  if bad or not (args.variants or args.logits_error):
+    ap.error(f"--variants: {bad or 'none'} not in {perf.VARIANTS}")
+  args.weights = bench.parse_list(args.weights, str, "weights")
+  if not args.weights or any(w not in quantize.WEIGHT_FORMATS for w in args.weights):
+    ap.error(f"--weights must list {quantize.WEIGHT_FORMATS}; got {args.weights}")
   args.layouts = bench.parse_list(args.layouts, str, "layouts")
   if not args.layouts or any(x not in LAYOUTS for x in args.layouts):
     ap.error(f"--layouts must list {LAYOUTS}; got {args.layouts}")
@@ -95,7 +107,7 @@ def main(argv=None) -> dict:
       model=cfg.to_dict(), tiny=args.tiny, prefix_len=cfg.prefix_len, action_len=cfg.action_len,
       steps=args.steps, num_classes=cfg.num_bins, repeats=args.repeats, warmup=args.warmup,
       hbm_bandwidth=bandwidth, peak_flops=peak, compile_threads=args.compile_threads, layouts={},
-      card_floors=[], results=[])
+      card_floors=[], logits_error={}, results=[])
   if args.append and os.path.exists(args.out):
     with open(args.out) as f:
       old = json.load(f)
@@ -103,28 +115,46 @@ def main(argv=None) -> dict:
             if old.get(k) != report[k]]
     if diff:
       raise SystemExit(f"--append: {args.out} differs in {diff}; write a new file instead")
-    report["layouts"], report["results"] = old.get("layouts", {}), old.get("results", [])
+    for key in ("layouts", "logits_error", "card_floors", "results"):
+      report[key] = old.get(key, report[key])
 
   for layout in args.layouts:
     lcfg = cfg.replace(llm=cfg.llm.replace(fused_projections=layout == "fused"))
     bench.log(f"{info['device_kind']}: random {layout} params ({'tiny' if args.tiny else 'Llama-2-7B'}, bf16)")
     params = bench.random_vla_params(lcfg, args.seed)
-    part_bytes = perf.read_bytes(params)
-    report["layouts"][layout] = dict(param_bytes=part_bytes, param_count=vla_lib.param_count(params))
-    report["card_floors"] = perf.card_floor_table(lcfg, args.variants, args.batch_sizes, args.steps, part_bytes)
-    for b in args.batch_sizes:
+    report["layouts"][layout] = dict(param_bytes=perf.read_bytes(params), param_count=vla_lib.param_count(params))
+    for weights in args.weights:  # the floors of H100 / H200 for what this run measures, by served bytes
+      served = jax.eval_shape(lambda p, w=weights: quantize.serving_params(p, w), params)
+      new = [dict(r, layout=layout, weights=weights, dequant=None) for r in perf.card_floor_table(
+          lcfg, args.variants, args.batch_sizes, args.steps, perf.read_bytes(served))]
+      keys = {_floor_key(r) for r in new}
+      report["card_floors"] = [r for r in report["card_floors"] if _floor_key(r) not in keys] + new
+    for b in args.batch_sizes if args.variants else ():
       for row in bench.measure_variants(lcfg, params, args.variants, b, args.steps, repeats=args.repeats,
                                         warmup=args.warmup, bandwidth=bandwidth, peak=peak, end_to_end=False,
-                                        threads=args.compile_threads, seed=args.seed + 1, log=bench.log):
+                                        weights=args.weights, threads=args.compile_threads, seed=args.seed + 1,
+                                        log=bench.log):
         row["layout"] = layout
-        key = (row["variant"], layout, b)
-        report["results"] = [r for r in report["results"]
-                             if (r["variant"], r.get("layout"), r["batch"]) != key] + [row]
+        report["results"] = [r for r in report["results"] if _key(r) != _key(row)] + [row]
         bench.log(" ".join(f"{k}={v}" for k, v in row.items() if k != "tokens"))
+        bench.write_report(report, args.out, args.md, markdown(report))
+    for weights in args.weights if args.logits_error else ():
+      if weights != "native":
+        err = bench.logits_error(lcfg, params, weights, batch=1, seed=args.seed + 2)
+        report["logits_error"][f"{layout}/{weights}"] = err
+        bench.log(f"logits error {layout}/{weights}: {err}")
         bench.write_report(report, args.out, args.md, markdown(report))
     del params
   print(markdown(report))
   return report
+
+
+def _key(row: dict):
+  return row["variant"], row.get("layout"), row["batch"], row.get("weights", "native"), row.get("dequant")
+
+
+def _floor_key(row: dict):
+  return (row["card"],) + _key(row)
 
 
 def markdown(report: dict) -> str:
@@ -138,14 +168,22 @@ def markdown(report: dict) -> str:
   rows = []
   for r in report["results"]:
     name = perf.DESCRIPTIONS[r["variant"]].format(T=report["steps"])
+    weights = r.get("weights", "native") + (f" ({r['dequant']})" if r.get("dequant") else "")
+    cols = [name, r.get("layout"), weights, r["batch"], r["llm_passes"]]
     if "error" in r:
-      rows.append([name, r.get("layout"), r["batch"], r["llm_passes"], "error: " + r["error"][:60]] + ["-"] * 5)
+      rows.append(cols + ["error: " + r["error"][:60]] + ["-"] * 5)
       continue
-    rows.append([name, r.get("layout"), r["batch"], r["llm_passes"], r["ms_median"], r["ms_per_sample"],
-                 r["weight_read_floor_ms"], r["roofline_floor_ms"], r["x_floor"], r["x_weight_read"]])
-  return head + "\n\n" + bench.markdown_table(
-      ["variant", "layout", "B", "LLM passes", "ms / chunk", "ms / sample", "weight-read floor ms",
+    rows.append(cols + [r["ms_median"], r["ms_per_sample"], r["weight_read_floor_ms"], r["roofline_floor_ms"],
+                        r["x_floor"], r["x_weight_read"]])
+  text = head + "\n\n" + bench.markdown_table(
+      ["variant", "layout", "weights", "B", "LLM passes", "ms / chunk", "ms / sample", "weight-read floor ms",
        "roofline floor ms", "x floor", "x weight read"], rows)
+  if report.get("logits_error"):
+    text += "\n\nAction-logit error against the native weights (one VLA forward, B=1, random weights):\n\n"
+    text += bench.markdown_table(["layout/weights", "max abs", "rel RMS", "argmax agreement"],
+                                 [[k] + [f"{e[c]:.4g}" for c in ("max_abs", "rel_rms", "argmax_agreement")]
+                                  for k, e in report["logits_error"].items()])
+  return text
 
 
 if __name__ == "__main__":

@@ -96,6 +96,7 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.decode.remask = True
   c.decode.eta_max = 0.5
   c.decode.candidates = "tempered"
+  c.decode.weights = "native"  # serving weight format: native | bf16 | int8 | fp8 (ddvla_jax/quantize.py)
 
   c.optim = ml_collections.ConfigDict()
   c.optim.learning_rate = 3e-4

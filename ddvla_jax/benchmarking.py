@@ -17,6 +17,7 @@ markdown table) through `write_report`, crash-safe after every row.
   latency_policy(cfg, params, v) the shipped `Policy` of a decode variant (perf.VARIANTS), random text
   measure_variants(...)          latency rows of every variant of one batch: `Policy.infer` end to end
                                  and/or its jitted device function, each with its floors (perf.py)
+  logits_error(cfg, params, w)   action-logit error of a serving weight format (int8 / fp8 / bf16)
   smoke_compiler_options(tiny)   cheaper XLA compile for --tiny CPU runs
   markdown_table(headers, rows)  a GitHub markdown table
   write_report(report, out, md)  JSON (and markdown) writer, safe to call after every row
@@ -328,28 +329,35 @@ def device_call(policy, obs: Dict[str, Any], rng):
 
 def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: int, *, repeats: int, warmup: int,
                      bandwidth: Optional[float], peak: Optional[float], end_to_end: bool = True,
-                     threads: int = 1, seed: int = 1, log: Callable[[str], None] = print,
-                     decode_changes: Optional[Dict[str, Any]] = None):
-  """Yields one row per variant for `batch` rows: timings, floors (`perf.chunk_floors` on the served
-  params) and ratios, or `error` (e.g. OOM) without stopping the others.
+                     weights: Sequence[str] = ("native",), threads: int = 1, seed: int = 1,
+                     log: Callable[[str], None] = print, decode_changes: Optional[Dict[str, Any]] = None):
+  """Yields one row per (serving weight format, variant) for `batch` rows: timings, floors
+  (`perf.chunk_floors` on the served params) and ratios, or `error` (e.g. OOM) without stopping the others.
 
-  Every variant's policy is compiled first, `threads` at a time (its first call). Then per variant:
-  `device_ms_*`, the jitted function on device-resident inputs; with `end_to_end`, `ms_*`, the
-  whole `Policy.infer` (otherwise `ms_*` are the device numbers). Ratios are of `ms_median`.
+  `weights`: `DecodeConfig.weights` formats (each tree converted once, shared by its variants);
+  `decode_changes`: other `DecodeConfig` fields. Every policy is compiled first, `threads` at a
+  time (its first call). Then per policy: `device_ms_*`, the jitted function on device-resident
+  inputs; with `end_to_end`, `ms_*`, the whole `Policy.infer` (otherwise `ms_*` are the device
+  numbers). Ratios are of `ms_median`; `tokens` holds row 0's tokens (formats can be compared).
   """
-  from ddvla_jax import perf
+  from ddvla_jax import perf, quantize
   obs = random_observation(cfg, batch, seed)
   rng = jax.random.key(seed)
-  policies = {v: latency_policy(cfg, params, v, steps, **(decode_changes or {})) for v in variants}
-  calls = {v: device_call(p, obs, rng) for v, p in policies.items()}
-  warm = run_all({v: (lambda fn=fn, args=args: jax.block_until_ready(fn(*args))) for v, (fn, args) in calls.items()},
+  served = {w: quantize.serving_params(params, w) for w in weights}
+  jobs = [(w, v) for w in weights for v in variants]
+  policies = {(w, v): latency_policy(cfg, served[w], v, steps, weights=w, **(decode_changes or {})) for w, v in jobs}
+  del served
+  calls = {job: device_call(p, obs, rng) for job, p in policies.items()}
+  warm = run_all({job: (lambda fn=fn, args=args: jax.block_until_ready(fn(*args))) for job, (fn, args) in calls.items()},
                  threads, log, what="compiled + first call")
-  for v in variants:
-    policy = policies[v]
-    fn, args = calls[v]
-    row = dict(variant=v, batch=batch, prefix_len=cfg.prefix_len, first_call_s=round(warm[v][1], 2))
-    row.update(perf.chunk_floors(cfg, v, batch, steps, perf.read_bytes(policy.params), bandwidth, peak))
-    err = warm[v][2]
+  for job in jobs:
+    policy = policies[job]
+    fn, args = calls[job]
+    row = dict(variant=job[1], batch=batch, weights=job[0],
+               dequant=quantize.dequant_mode() if job[0] in quantize.QUANTIZED else None,
+               prefix_len=cfg.prefix_len, first_call_s=round(warm[job][1], 2))
+    row.update(perf.chunk_floors(cfg, job[1], batch, steps, perf.read_bytes(policy.params), bandwidth, peak))
+    err = warm[job][2]
     if err is None:
       try:
         times, (_, tokens, _) = time_calls(fn, *args, repeats=repeats, warmup=warmup)
@@ -363,10 +371,34 @@ def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: in
         if end_to_end:
           stats = summarize_ms(time_calls(lambda: policy.infer(obs, rng), repeats=repeats, warmup=1)[0])
         row.update(stats, ms_per_sample=round(stats["ms_median"] / batch, 3), **perf.ratios(stats["ms_median"], row))
-        row["tokens"] = tokens[0].tolist()  # row 0, so formats (quantized weights) can be compared
+        row["tokens"] = tokens[0].tolist()
       except Exception as e:  # noqa: BLE001  (e.g. OOM at a large batch: keep the other rows)
         err = e
     if err is not None:
       row["error"] = error_text(err)
-    del calls[v], policies[v]  # free the executable before the next variant's timing
+    del calls[job], policies[job], policy, fn, args  # free the executable before the next timing
     yield row
+
+
+def logits_error(cfg, params, weights: str, batch: int = 1, seed: int = 0) -> Dict[str, float]:
+  """How far the action logits of `weights` (`quantize.WEIGHT_FORMATS`) are from the params as given:
+  one `VLA` forward (random prompt, all-[MASK] actions: the first diffusion pass) on both trees in one
+  jitted call. Returns max_abs, rel_rms (RMS error / RMS logit) and argmax_agreement over B x L."""
+  import jax.numpy as jnp
+  from ddvla_jax import quantize
+  from ddvla_jax.models import vla as vla_lib
+  model = vla_lib.VLA(cfg)
+  images, view_valid, proprio, prompt_ids, prompt_valid, _ = vla_lib.dummy_inputs(cfg, batch)
+  prompt_ids = jax.random.randint(jax.random.key(seed), prompt_ids.shape, 4, cfg.llm.vocab_size, jnp.int32)
+  actions = jnp.full((batch, cfg.action_len), cfg.num_bins, jnp.int32)
+  served = quantize.serving_params(params, weights)
+
+  @jax.jit
+  def both(ref_params, new_params):
+    f = lambda p: model.apply({"params": p}, images, view_valid, proprio, prompt_ids, prompt_valid, actions)
+    ref, new = f(ref_params), f(new_params)
+    err = new - ref
+    return dict(max_abs=jnp.max(jnp.abs(err)), rel_rms=jnp.sqrt(jnp.mean(err ** 2) / jnp.mean(ref ** 2)),
+                argmax_agreement=jnp.mean(jnp.argmax(new, -1) == jnp.argmax(ref, -1)))
+
+  return {k: round(float(x), 6) for k, x in both(params, served).items()}

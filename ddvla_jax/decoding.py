@@ -61,6 +61,7 @@ import numpy as np
 
 from ddvla_jax._config_io import check_keys
 from ddvla_jax.masking import SCHEDULES, _check_choice
+from ddvla_jax.quantize import WEIGHT_FORMATS
 
 RANKINGS = ("max_confidence", "confidence_gap", "random")
 TEMPERATURES = ("linear", "fixed")
@@ -94,6 +95,9 @@ class DecodeConfig:
     eta_max: re-masking threshold at the end: eta_k = eta_max * k / T.
     candidates: "tempered" (sample at tau_k, rank by confidence: docs/design.md, "Decoding") or
       "noisy_ranking" (sample at temperature 1, rank with tau_k-scaled Gumbel noise: the released code).
+    weights: serving format of the LLM block kernels, `quantize.WEIGHT_FORMATS`: "native" (as stored),
+      "bf16", "int8" or "fp8" (weight-only, per-channel scales); applied by `Policy` at load and by
+      `policy.generate`, not by the decoders here.
   """
   steps: int = 12
   schedule: str = "cosine"
@@ -103,6 +107,7 @@ class DecodeConfig:
   remask: bool = True
   eta_max: float = 0.5
   candidates: str = "tempered"
+  weights: str = "native"
 
   def __post_init__(self):
     _check_positive_int("steps", self.steps)
@@ -118,9 +123,15 @@ class DecodeConfig:
         not 0.0 <= self.eta_max <= 1.0:
       raise ValueError(f"eta_max must be a float in [0, 1]; got {self.eta_max!r}")
     _check_choice("candidates", self.candidates, CANDIDATE_RULES)
+    _check_choice("weights", self.weights, WEIGHT_FORMATS)
 
   def to_dict(self) -> Dict[str, Any]:
-    return dataclasses.asdict(self)
+    d = dataclasses.asdict(self)
+    # Omitted when native, so specs and results written before the field existed still compare
+    # equal (eval resume, checkpoint identity checks); from_dict fills the default back in.
+    if d["weights"] == "native":
+      del d["weights"]
+    return d
 
   @classmethod
   def from_dict(cls, d: Mapping[str, Any]) -> "DecodeConfig":

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ddvla_jax import decoding
+from ddvla_jax import decoding, quantize
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.normalize import Normalizer
 from ddvla_jax.policy_spec import DECODERS, DecoderSpec, ImageSpec, PolicySpec
@@ -50,6 +50,8 @@ def generate(model: vla_lib.VLA, params, inputs: Dict[str, Array], rng: Array, *
     raise ValueError(f"decoder={decoder!r} is not one of {DECODERS}")
   c = model.config
   attention = attention or c.attention
+  # Serving weight format (int8 / fp8 / bf16); a no-op for params `Policy` already converted at load.
+  params = quantize.serving_params(params, decode_config.weights)
   args = (inputs["images"], inputs["view_valid"], inputs["proprio"], inputs["prompt_ids"],
           inputs["prompt_valid"])
   b, l, k = inputs["prompt_ids"].shape[0], c.action_len, c.num_bins
@@ -130,7 +132,8 @@ class Policy:
       raise ValueError(f"on_bad_prompt={self.on_bad_prompt!r} is not one of ('warn', 'error')")
     self._warned = set()
     self.model = vla_lib.VLA(self.config)
-    self.params = nn.unbox(self.params)
+    # Converted once here (decode_config.weights: int8 / fp8 / bf16), not per call.
+    self.params = quantize.serving_params(nn.unbox(self.params), self.decode_config.weights)
     c = self.config
     if self.normalizer is None and c.proprio_dim and self.norm_stats is not None and "proprio" in self.norm_stats:
       self.normalizer = Normalizer.from_stats(self.norm_stats["proprio"])

@@ -76,14 +76,17 @@ def test_policy_latency_tiny_report(tmp_path):
   assert "cpu" in table and table.count("\n| ") >= 3 and "prefix KV cache" in table and "x floor" in table
 
 
-def test_decode_latency_tiny_report(tmp_path):
-  """benchmarks/decode_latency.py runs every variant at a tiny shape on CPU; --append adds rows."""
+def _decode_latency(tmp_path, *args):
   out, md = tmp_path / "decode.json", tmp_path / "decode.md"
-  common = ["--tiny", "--out", str(out), "--md", str(md), "--hbm-bandwidth", "1e11", "--peak-flops", "1e12",
-            "--repeats", "2", "--compile-threads", "2"]
-  decode_latency.main(common + ["--variants", "dd_cache,parallel,ar"])
-  report = decode_latency.main(common + ["--variants", "dd_full", "--append"])
+  report = decode_latency.main(["--tiny", "--out", str(out), "--md", str(md), "--hbm-bandwidth", "1e11",
+                                "--peak-flops", "1e12", "--repeats", "2", "--compile-threads", "2"] + list(args))
   assert json.loads(out.read_text())["results"] == json.loads(json.dumps(report["results"]))
+  return report, md.read_text()
+
+
+def test_decode_latency_tiny_report(tmp_path):
+  """benchmarks/decode_latency.py runs every variant at a tiny shape on CPU; every row has its floors."""
+  report, md = _decode_latency(tmp_path, "--variants", ",".join(perf.VARIANTS))
   rows = {r["variant"]: r for r in report["results"]}
   assert set(rows) == set(perf.VARIANTS) and report["prefix_len"] == 12 and report["action_len"] == 14
   assert report["layouts"]["separate"]["param_bytes"]["vision_once"] == 0  # decode only: no towers
@@ -91,9 +94,23 @@ def test_decode_latency_tiny_report(tmp_path):
     assert "error" not in r, r
     assert r["llm_passes"] == len(perf.llm_passes(r["variant"], 12, 14, 12)) and r["layout"] == "separate"
     assert all(_positive(r[k]) for k in ("ms_median", "floor_ms", "x_floor", "x_weight_read")), r
-  assert "exact prefix KV cache" in md.read_text() and "x floor" in md.read_text()
-  with pytest.raises(SystemExit):
-    decode_latency.main(common[:-4] + ["--variants", "dd_cache", "--append", "--prefix-len", "10"])
+  assert "exact prefix KV cache" in md and "x floor" in md
+
+
+def test_decode_latency_appends_weight_formats_and_logits_error(tmp_path):
+  """--append adds an int8 row and the int8 logit error to an existing report (the gpu_suite quant parts)."""
+  _decode_latency(tmp_path, "--variants", "dd_cache")
+  report, md = _decode_latency(tmp_path, "--variants", "dd_cache", "--weights", "int8", "--logits-error", "--append")
+  native, int8 = report["results"]
+  assert (native["weights"], int8["weights"], int8["dequant"]) == ("native", "int8", "output")
+  assert "error" not in int8 and len(int8["tokens"]) == 14
+  # int8 serving halves the block bytes, so its weight-read floor is lower.
+  assert int8["weight_read_floor_ms"] < 0.75 * native["weight_read_floor_ms"]
+  assert set(report["logits_error"]) == {"separate/int8"} and report["logits_error"]["separate/int8"]["rel_rms"] < 0.02
+  assert {(r["variant"], r["weights"]) for r in report["card_floors"]} == {("dd_cache", "native"), ("dd_cache", "int8")}
+  assert "int8 (output)" in md and "rel RMS" in md
+  with pytest.raises(SystemExit):  # other shapes are not appended to a report
+    _decode_latency(tmp_path, "--variants", "dd_cache", "--append", "--prefix-len", "10")
 
 
 @pytest.mark.parametrize("towers", [False, pytest.param(True, marks=pytest.mark.slow)])
@@ -320,7 +337,9 @@ def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
   r, _ = _gpu_suite("nonsense", tmp_path)
   assert r.returncode == 2 and "unknown part nonsense" in r.stdout
   parts = {"decode": ["decode_latency"], "decode_batch": ["decode_latency"] * 2,
-           "decode_extra": ["decode_latency"] * 2, "policy": ["policy_latency"], "train": ["train_throughput"]}
+           "decode_extra": ["decode_latency"] * 2, "quant": ["decode_latency"], "quant_operand": ["decode_latency"],
+           "quant_logits": ["decode_latency"], "policy": ["policy_latency"],
+           "train": ["train_throughput"]}
   parts["latency"] = parts["decode"] + parts["decode_batch"] + parts["decode_extra"] + parts["policy"]
   for part, scripts in parts.items():
     r, calls = _gpu_suite(part, tmp_path)

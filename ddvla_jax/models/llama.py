@@ -29,7 +29,9 @@ the 7B, ~1.5 GB per step), while the read-only pass never copies it.
 
 Dtypes. `param_dtype` is the storage dtype of the params, `dtype` the compute
 dtype (weights are cast at use); attention softmax and RMSNorm statistics run
-in float32, and logits are returned in float32.
+in float32, and logits are returned in float32. For serving, the block kernels
+may be given as `quantize.QuantizedWeight` (int8 / fp8, weight-only) in place
+of arrays; `dense` applies them (ddvla_jax/quantize.py).
 
 Logical axis names (every param is wrapped with `nn.with_logical_partitioning`
 so `nn.get_partition_spec` / `nn.logical_to_mesh_sharding` work on the output
@@ -67,6 +69,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ddvla_jax._config_io import check_keys
+from ddvla_jax import quantize
+from ddvla_jax.quantize import QuantizedWeight
 
 Array = jax.Array
 
@@ -315,6 +319,19 @@ def einsum_f32(eq: str, a: Array, b: Array) -> Array:
   return jnp.einsum(eq, a, b, preferred_element_type=jnp.float32)
 
 
+def dense(eq: str, x: Array, w, dtype) -> Array:
+  """`einsum(eq, x, w)` in compute `dtype`, for every block kernel. A `quantize.QuantizedWeight`
+  (int8 / fp8 serving) is applied as (x @ q) * scale with float32 accumulation: a convert on the
+  matmul operand and a per-channel scale on its output, both fused by XLA into the matmul, so no
+  dequantized copy of the weight exists. The kernel's output axes are the output's trailing axes.
+  DDVLA_DEQUANT=operand computes x @ (q * s) instead (`quantize.DEQUANT_MODES`), to compare on a GPU."""
+  if isinstance(w, QuantizedWeight):
+    if quantize.dequant_mode() == "operand":  # x @ (q * s): the dequantization on the operand instead
+      return jnp.einsum(eq, x, (w.q.astype(jnp.float32) * w.scale).astype(dtype))
+    return (einsum_f32(eq, x, w.q.astype(dtype)) * w.output_scale()).astype(dtype)
+  return jnp.einsum(eq, x, w.astype(dtype))
+
+
 def attend(q: Array, ks, vs, mask: Array) -> Array:
   """Masked GQA attention without repeating k/v.
 
@@ -355,7 +372,7 @@ class Attention(nn.Module):
       g = h // kv
       wqkv = _param(self, "qkv_proj", (d, kv, g + 2, dh), ("embed", "kv_heads", None, "head_dim"),
                     _kernel_init, c.param_dtype)
-      qkv = jnp.einsum("bsd,dngk->bsngk", x, wqkv.astype(c.dtype))  # [B, S, KV, G + 2, Dh]
+      qkv = dense("bsd,dngk->bsngk", x, wqkv, c.dtype)  # [B, S, KV, G + 2, Dh]
       b, s = x.shape[:2]
       q = qkv[:, :, :, :g].reshape(b, s, h, dh)  # q head n * G + j belongs to kv head n
       k, v = qkv[:, :, :, g], qkv[:, :, :, g + 1]
@@ -366,9 +383,9 @@ class Attention(nn.Module):
                   c.param_dtype)
       wv = _param(self, "v_proj", (d, kv, dh), ("embed", "kv_heads", "head_dim"), _kernel_init,
                   c.param_dtype)
-      q = jnp.einsum("bsd,dhk->bshk", x, wq.astype(c.dtype))
-      k = jnp.einsum("bsd,dhk->bshk", x, wk.astype(c.dtype))
-      v = jnp.einsum("bsd,dhk->bshk", x, wv.astype(c.dtype))
+      q = dense("bsd,dhk->bshk", x, wq, c.dtype)
+      k = dense("bsd,dhk->bshk", x, wk, c.dtype)
+      v = dense("bsd,dhk->bshk", x, wv, c.dtype)
     wo = _param(self, "o_proj", (h, dh, d), ("heads", "head_dim", "embed"), _kernel_init,
                 c.param_dtype)
     q = apply_rope(q, positions, c.rope_theta, c.rope_scaling)
@@ -390,7 +407,7 @@ class Attention(nn.Module):
       out = attend(q, ck.astype(c.dtype), cv.astype(c.dtype), attn_mask)
     else:  # read-only cache: keys are [cache slots, new tokens]; nothing is copied
       out = attend(q, (cache["k"].astype(c.dtype), k), (cache["v"].astype(c.dtype), v), attn_mask)
-    out = jnp.einsum("bshk,hkd->bsd", out, wo.astype(c.dtype))
+    out = dense("bshk,hkd->bsd", out, wo, c.dtype)
     return out, new_cache
 
 
@@ -406,15 +423,15 @@ class MLP(nn.Module):
     if c.fused_projections:
       wgu = _param(self, "gate_up_proj", (d, 2, f), ("embed", None, "mlp"), _kernel_init,
                    c.param_dtype)
-      gu = jnp.einsum("bsd,dtf->bstf", x, wgu.astype(c.dtype))
+      gu = dense("bsd,dtf->bstf", x, wgu, c.dtype)
       g, u = gu[:, :, 0], gu[:, :, 1]
     else:
       wg = _param(self, "gate_proj", (d, f), ("embed", "mlp"), _kernel_init, c.param_dtype)
       wu = _param(self, "up_proj", (d, f), ("embed", "mlp"), _kernel_init, c.param_dtype)
-      g = jnp.einsum("bsd,df->bsf", x, wg.astype(c.dtype))
-      u = jnp.einsum("bsd,df->bsf", x, wu.astype(c.dtype))
+      g = dense("bsd,df->bsf", x, wg, c.dtype)
+      u = dense("bsd,df->bsf", x, wu, c.dtype)
     wd = _param(self, "down_proj", (f, d), ("mlp", "embed"), _kernel_init, c.param_dtype)
-    return jnp.einsum("bsf,fd->bsd", nn.silu(g) * u, wd.astype(c.dtype))
+    return dense("bsf,fd->bsd", nn.silu(g) * u, wd, c.dtype)
 
 
 class Block(nn.Module):
