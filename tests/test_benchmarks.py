@@ -279,6 +279,27 @@ def test_full_size_policy_variants_trace_at_openvla_7b_shapes():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("weights", ["native", "int8", "fp8"])
+def test_full_size_decode_only_traces_with_each_weight_format(weights):
+  """decode_latency's 7B model traces for every variant with native, int8 and fp8 kernels (abstract:
+  no memory), and the int8 / fp8 floors are about half the native one."""
+  import flax.linen as nn
+  from ddvla_jax import quantize
+  cfg = decode_latency.model_config(tiny=False, prefix_len=290)
+  assert cfg.prefix_len == 290 and cfg.action_len == 56 and not cfg.vision
+  abstract = jax.eval_shape(lambda r: nn.unbox(vla_lib.init_params(cfg, r)), jax.random.key(0))
+  served = jax.eval_shape(lambda p: quantize.serving_params(p, weights), abstract)
+  floors = perf.chunk_floors(cfg, "dd_cache", 1, 12, perf.read_bytes(served), *perf.card_specs("NVIDIA H200"))
+  assert floors["weight_read_floor_ms"] == pytest.approx(35.1 if weights == "native" else 17.6, abs=0.1)
+  obs = bench.random_observation(cfg, 1)
+  for variant in perf.VARIANTS:
+    fn, args = bench.device_call(bench.latency_policy(cfg, served, variant, 12, weights=weights), obs,
+                                 jax.random.key(0))
+    _, tokens, _ = jax.eval_shape(fn, *args)
+    assert tokens.shape == (1, 56), (weights, variant)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["small", "1b"])
 def test_full_size_train_step_traces_and_flops_are_close_to_6nd(name):
   import flax.linen as nn
