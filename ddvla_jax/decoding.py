@@ -7,7 +7,7 @@
 * `decode_with_prefix`: the same with a prefix KV cache computed once and
   reused by all T action passes.
 * `decode_autoregressive`: left-to-right decoding over L steps with a cache
-  carried by the caller's `step_fn` (the AR baseline).
+  carried by the caller's `step_fn` (the AR baseline, and the FAST head).
 
 The decoders are model-agnostic: they see the model only as `logits_fn`,
 `actions_fn` or `step_fn`. The [MASK] id is `num_classes` (K), one past the

@@ -53,21 +53,23 @@ def heldout_rows(episodes: Sequence[Dict[str, Any]], horizon: int, stride: int =
 def heldout_accuracy(policy, episodes: Sequence[Dict[str, Any]], stride: int = 10, batch_size: int = 64,
                      seed: int = 0) -> Dict[str, Any]:
   """Token accuracy and action error of `policy` on held-out expert windows,
-  overall and per instruction. Uses `policy.infer` (the serving path)."""
+  overall and per instruction. Uses `policy.infer` (the serving path).
+
+  Tokens are the K-bin tokens of the predicted and the target actions (`action_tokenizer.bins`):
+  for the K-bin heads the decoded tokens themselves (bin centres re-encode to their bin), and
+  the same measure for the FAST head, whose outputs are not K-bin tokens."""
   import jax
   images, proprio, instructions, targets, _ = heldout_rows(episodes, policy.horizon, stride)
-  tok = policy.action_tokenizer
+  tok = policy.action_tokenizer.bins
   n, h, d = targets.shape
-  pred_tokens, pred_actions = [], []
+  pred_actions = []
   for s in range(0, n, batch_size):
     sl = slice(s, min(s + batch_size, n))
     obs = {"images": images[sl], "proprio": proprio[sl], "instruction": instructions[sl]}
-    actions, tokens, _ = policy.infer(obs, jax.random.key(seed + s), return_trace=True)
-    pred_tokens.append(np.asarray(tokens))
-    pred_actions.append(np.asarray(actions))
-  pred_tokens = np.concatenate(pred_tokens).reshape(n, h, d)
+    pred_actions.append(np.asarray(policy.infer(obs, jax.random.key(seed + s))))
   pred_actions = np.concatenate(pred_actions)
-  target_tokens = np.asarray(tok.tokenize_chunk(targets)).reshape(n, h, d)
+  pred_tokens = np.asarray(tok.encode(pred_actions))        # [N, H, D]
+  target_tokens = np.asarray(tok.encode(targets))
   hit = pred_tokens == target_tokens                       # [N, H, D]
   err = np.abs(pred_actions - targets)                     # [N, H, D]
 

@@ -6,11 +6,13 @@
                             "instruction": ["put the bowl on the plate", ...]})
     # actions: [B, H, 7] float32 numpy
 
-`generate` is the one function that turns model inputs into action tokens
-for every decoder (discrete diffusion with the exact prefix cache, full
-recompute for `full_bidirectional`, parallel = T 1, random order, AR with
-the KV cache); `Policy.infer` and the MJX rollouts (`Policy.policy_fn`) both
-call it, so what is evaluated is what is served.
+`generate` is the one function that turns model inputs into the decoder's
+output for every decoder (`SAMPLERS`: discrete diffusion with the exact prefix
+cache, full recompute for `full_bidirectional`, parallel = T 1, random order;
+AR with the KV cache, for the K-bin and the FAST tokens), and the policy's
+action codec turns that output into actions (`Policy.act`). `Policy.infer`,
+the MJX rollouts (`Policy.policy_fn`) and the server's batcher all call
+`Policy.act`, so what is evaluated is what is served.
 """
 from __future__ import annotations
 
@@ -27,16 +29,44 @@ import numpy as np
 from ddvla_jax import decoding
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.normalize import Normalizer
-from ddvla_jax.policy_spec import DECODERS, DecoderSpec, ImageSpec, PolicySpec
-from ddvla_jax.tokenizer import ActionTokenizer
+from ddvla_jax.policy_spec import DecoderSpec, ImageSpec, PolicySpec
 
 Array = jax.Array
+
+
+def _sample_diffusion(apply, args, rng, c, b, decode_config, attention):
+  l, k = c.action_len, c.num_bins
+  if attention == "full_bidirectional":
+    logits_fn = lambda t: apply(*args, t, "full_bidirectional")
+    return decoding.decode(logits_fn, rng, batch_size=b, length=l, num_classes=k, config=decode_config)
+  prefix_fn = lambda: apply(*args, method=vla_lib.VLA.prefix)
+  # Read-only cache: the T passes never copy the loop-invariant prefix cache.
+  actions_fn = lambda st, t: apply(st, t, write_cache=False, method=vla_lib.VLA.actions)[0]
+  return decoding.decode_with_prefix(prefix_fn, actions_fn, rng, batch_size=b, length=l, num_classes=k,
+                                     config=decode_config)
+
+
+def _sample_autoregressive(apply, args, rng, c, b, decode_config, attention):
+  state = apply(*args, method=vla_lib.VLA.prefix)
+
+  def step_fn(st, prev, i):
+    logits, st = apply(st, prev[:, None], i, "causal", method=vla_lib.VLA.actions)
+    return logits[:, 0], st
+
+  tokens, _ = decoding.decode_autoregressive(step_fn, rng, state, batch_size=b, length=c.action_len,
+                                             num_classes=c.num_bins, temperature=0.0)
+  return tokens, None
+
+
+# decoder kind -> sampler `(apply, model args, rng, VLAConfig, B, DecodeConfig, attention) -> (output, trace)`.
+SAMPLERS = {"diffusion": _sample_diffusion, "ar": _sample_autoregressive}
 
 
 def generate(model: vla_lib.VLA, params, inputs: Dict[str, Array], rng: Array, *,
              decode_config: decoding.DecodeConfig, decoder: str = "diffusion",
              attention: Optional[str] = None):
-  """Action tokens `[B, L]` int32 and the decoder trace (None for AR).
+  """The decoder's output, action tokens `[B, L]` int32, and its trace (None for AR); the
+  policy's action codec turns the tokens into actions.
 
   Args:
     inputs: `images [B, V, S, S, 3] uint8`, `view_valid [B, V]`, `proprio [B, P]`
@@ -46,32 +76,13 @@ def generate(model: vla_lib.VLA, params, inputs: Dict[str, Array], rng: Array, *
     attention: the training attention (`full_bidirectional` decodes by full
       recompute, since its prefix sees the actions and has no exact cache).
   """
-  if decoder not in DECODERS:
-    raise ValueError(f"decoder={decoder!r} is not one of {DECODERS}")
-  c = model.config
-  attention = attention or c.attention
+  if decoder not in SAMPLERS:
+    raise ValueError(f"decoder={decoder!r} is not one of {tuple(SAMPLERS)}")
   args = (inputs["images"], inputs["view_valid"], inputs["proprio"], inputs["prompt_ids"],
           inputs["prompt_valid"])
-  b, l, k = inputs["prompt_ids"].shape[0], c.action_len, c.num_bins
   apply = functools.partial(model.apply, {"params": params})
-  if decoder == "ar":
-    state = apply(*args, method=vla_lib.VLA.prefix)
-
-    def step_fn(st, prev, i):
-      logits, st = apply(st, prev[:, None], i, "causal", method=vla_lib.VLA.actions)
-      return logits[:, 0], st
-
-    tokens, _ = decoding.decode_autoregressive(step_fn, rng, state, batch_size=b, length=l, num_classes=k,
-                                               temperature=0.0)
-    return tokens, None
-  if attention == "full_bidirectional":
-    logits_fn = lambda t: apply(*args, t, "full_bidirectional")
-    return decoding.decode(logits_fn, rng, batch_size=b, length=l, num_classes=k, config=decode_config)
-  prefix_fn = lambda: apply(*args, method=vla_lib.VLA.prefix)
-  # Read-only cache: the T passes never copy the loop-invariant prefix cache.
-  actions_fn = lambda st, t: apply(st, t, write_cache=False, method=vla_lib.VLA.actions)[0]
-  return decoding.decode_with_prefix(prefix_fn, actions_fn, rng, batch_size=b, length=l, num_classes=k,
-                                     config=decode_config)
+  return SAMPLERS[decoder](apply, args, rng, model.config, inputs["prompt_ids"].shape[0], decode_config,
+                           attention or model.config.attention)
 
 
 def preprocess_images(images: Array, image_size: int, crop_scale: float = 1.0) -> Array:
@@ -93,12 +104,13 @@ class Policy:
   Attributes:
     params: network params (plain arrays).
     config: `VLAConfig`.
-    action_tokenizer: `ActionTokenizer` (holds the action q01/q99).
+    action_tokenizer: the action codec (tokenizer.py; holds the action q01/q99): `ActionTokenizer`,
+      or `fast.FastTokenizer`.
     text_tokenizer: a `ddvla_jax.text` tokenizer.
     norm_stats: dataset stats (data/stats.py layout), only to build `normalizer` when that is not given.
     normalizer: the proprio `Normalizer` (the training pipeline's, mask included).
     decode_config: decoder settings (can be replaced per call of `with_decoding`).
-    decoder: `diffusion` or `ar` (the objective it was trained with).
+    decoder: `diffusion` or `ar` (policy_spec.HEADS: from the objective it was trained with).
     crop_scale: eval center-crop scale (< 1 when trained with random crops).
     prompt_template: OpenVLA-style template with `{instruction}`.
     source_image_size: side of the camera images it was trained on (MJX demos are rendered at
@@ -110,7 +122,7 @@ class Policy:
   """
   params: Any
   config: vla_lib.VLAConfig
-  action_tokenizer: ActionTokenizer
+  action_tokenizer: Any
   text_tokenizer: Any
   norm_stats: Optional[dict] = None
   normalizer: Optional[Normalizer] = None
@@ -124,8 +136,8 @@ class Policy:
   source_image_size: int = 0
 
   def __post_init__(self):
-    if self.decoder not in DECODERS:
-      raise ValueError(f"decoder={self.decoder!r} is not one of {DECODERS}")
+    if self.decoder not in SAMPLERS:
+      raise ValueError(f"decoder={self.decoder!r} is not one of {tuple(SAMPLERS)}")
     if self.on_bad_prompt not in ("warn", "error"):
       raise ValueError(f"on_bad_prompt={self.on_bad_prompt!r} is not one of ('warn', 'error')")
     self._warned = set()
@@ -186,11 +198,17 @@ class Policy:
     return {"images": images, "view_valid": view_valid, "proprio": proprio,
             "prompt_ids": jnp.asarray(prompt_ids, jnp.int32), "prompt_valid": jnp.asarray(prompt_valid, bool)}
 
+  def act(self, params, inputs: Dict[str, Array], rng: Array):
+    """Model inputs (`model_inputs`) -> (actions `[B, H, D]` float32, decoded `[B]` bool, the
+    decoder's output, its trace); jit-able. `decoded` is False where the codec could not read
+    the output (a FAST sequence that is not H x D coefficients) and fell back (fast.py)."""
+    out, trace = generate(self.model, params, inputs, rng, decode_config=self.decode_config,
+                          decoder=self.decoder, attention=self.attention)
+    actions, ok = self.action_tokenizer.decode_status(out)
+    return actions, ok, out, trace
+
   def _infer_impl(self, params, images, proprio, prompt_ids, prompt_valid, rng):
-    inputs = self.model_inputs(images, proprio, prompt_ids, prompt_valid)
-    tokens, trace = generate(self.model, params, inputs, rng, decode_config=self.decode_config,
-                             decoder=self.decoder, attention=self.attention)
-    return self.action_tokenizer.detokenize_chunk(tokens), tokens, trace
+    return self.act(params, self.model_inputs(images, proprio, prompt_ids, prompt_valid), rng)
 
   def validate(self, obs: Dict[str, Any]) -> None:
     """Raises ValueError naming the bad field, its shape/dtype and the expected one."""
@@ -257,16 +275,18 @@ class Policy:
     """obs -> actions `[B, H, 7]` float32 numpy (un-normalized bin centers).
 
     `rng` defaults to a fixed key, so repeated calls are deterministic.
-    With `return_trace=True` also returns (tokens [B, L], decoder trace).
-    With `return_info=True` the prompt report of `check_prompts` comes last.
+    With `return_trace=True` also returns (the decoder's output, tokens [B, L]; decoder trace).
+    With `return_info=True` the prompt report of `check_prompts` comes last, with
+    "decode_failures": the rows whose output the codec could not read (decoded to its fallback).
     """
     self.validate(obs)
     info = self.check_prompts(obs["instruction"])
     ids, valid = self.encode_instructions(obs["instruction"])  # warns once per process on truncation
     rng = jax.random.key(0) if rng is None else rng
     proprio = obs.get("proprio") if self.config.proprio_dim else None
-    actions, tokens, trace = self._infer(self.params, jnp.asarray(obs["images"]), proprio, ids, valid, rng)
+    actions, ok, tokens, trace = self._infer(self.params, jnp.asarray(obs["images"]), proprio, ids, valid, rng)
     actions = np.asarray(actions, np.float32)
+    info["decode_failures"] = np.flatnonzero(~np.asarray(ok)).tolist()
     out = (actions, np.asarray(tokens), trace) if return_trace else (actions,)
     out += (info,) if return_info else ()
     return out if len(out) > 1 else out[0]
@@ -284,10 +304,7 @@ class Policy:
     params = self.params if params is None else params
 
     def fn(obs, rng):
-      inputs = self.model_inputs(obs["images"], obs.get("proprio"), ids, valid)
-      tokens, _ = generate(self.model, params, inputs, rng, decode_config=self.decode_config,
-                           decoder=self.decoder, attention=self.attention)
-      return self.action_tokenizer.detokenize_chunk(tokens)
+      return self.act(params, self.model_inputs(obs["images"], obs.get("proprio"), ids, valid), rng)[0]
     return fn
 
   # ---------------------------------------------------------- the spec

@@ -5,7 +5,9 @@ and LIBERO evaluations and the server are built from it and the params alone,
 never from the training config. Its parts:
 
   model             VLAConfig (network shapes, attention, prompt slots)
-  action_tokenizer  ActionTokenizer (action q01/q99, binary gripper dims, bins)
+  action_tokenizer  the head's action codec (tokenizer.py): ActionTokenizer (action q01/q99, binary
+                    gripper dims, bins) or FastTokenizer (its BPE included);
+                    its "kind" key says which (absent: the K-bin tokenizer)
   normalizer        Normalizer of the proprio input (the training pipeline's, mask included), or None
   decoder           DecoderSpec: which decoder (`diffusion` / `ar`), the attention it decodes with,
                     and its DecodeConfig
@@ -27,16 +29,28 @@ from typing import Any, Mapping, Optional
 from ddvla_jax import decoding
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.normalize import Normalizer
-from ddvla_jax.tokenizer import ActionTokenizer
+from ddvla_jax.tokenizer import ActionTokenizer, codec_from_dict
 
 SPEC_FORMAT = 1
 SPEC_FILE = "policy.json"
 DECODERS = ("diffusion", "ar")
+# The action heads: training objective -> (decoder kind, action codec kind). train_step.LOSSES holds
+# their losses, policy.SAMPLERS the decoders, tokenizer.codec_from_dict the codecs.
+HEADS = {"diffusion": ("diffusion", "bins"), "parallel": ("diffusion", "bins"), "ar": ("ar", "bins"),
+         "fast": ("ar", "fast")}
 
 
 def decoder_for_objective(objective: str) -> str:
-  """The decoder that serves a training objective: `ar` for ar, `diffusion` (T = 1 for parallel) else."""
-  return "ar" if objective == "ar" else "diffusion"
+  """The decoder that serves a training objective (`diffusion` with T = 1 for parallel)."""
+  if objective not in HEADS:
+    raise ValueError(f"objective={objective!r} is not one of {tuple(HEADS)}")
+  return HEADS[objective][0]
+
+
+def codec_for_objective(objective: str) -> str:
+  """The action codec kind a training objective's head uses (tokenizer.CODEC_KINDS)."""
+  decoder_for_objective(objective)  # names an unknown objective
+  return HEADS[objective][1]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +98,7 @@ class ImageSpec:
 class PolicySpec:
   """Equality is of the serialized form (the tokenizer holds arrays)."""
   model: vla_lib.VLAConfig
-  action_tokenizer: ActionTokenizer
+  action_tokenizer: Any  # an action codec: ActionTokenizer or fast.FastTokenizer
   normalizer: Optional[Normalizer]
   decoder: DecoderSpec
   image: ImageSpec
@@ -93,6 +107,11 @@ class PolicySpec:
   def __post_init__(self):
     if self.image.size != self.model.image_size:
       raise ValueError(f"image.size={self.image.size} differs from the model's image_size={self.model.image_size}")
+    fixed = self.action_tokenizer.model_fields()  # the action block the codec was made for
+    wrong = sorted(k for k, v in fixed.items() if getattr(self.model, k) != v)
+    if wrong:
+      raise ValueError(f"the {self.action_tokenizer.kind!r} action tokenizer needs model {fixed}; the model has "
+                       f"{ {k: getattr(self.model, k) for k in wrong} }")
     if self.normalizer is not None and self.model.proprio_dim and self.normalizer.dim != self.model.proprio_dim:
       raise ValueError(f"the proprio normalizer has {self.normalizer.dim} dims; the model takes "
                        f"{self.model.proprio_dim}")
@@ -115,7 +134,7 @@ class PolicySpec:
     """Raises ValueError naming the part that does not parse."""
     if d.get("format") != SPEC_FORMAT:
       raise ValueError(f"format {d.get('format')!r} is not {SPEC_FORMAT} (written by another ddvla_jax version)")
-    parts = {"model": vla_lib.VLAConfig.from_dict, "action_tokenizer": ActionTokenizer.from_dict,
+    parts = {"model": vla_lib.VLAConfig.from_dict, "action_tokenizer": codec_from_dict,
              "normalizer": lambda x: None if x is None else Normalizer.from_dict(x),
              "decoder": DecoderSpec.from_dict, "image": ImageSpec.from_dict}
     out = {}
@@ -130,7 +149,7 @@ class PolicySpec:
 
   # ------------------------------------------------------------ build
   @classmethod
-  def from_training(cls, config: Mapping[str, Any], model: vla_lib.VLAConfig, action_tokenizer: ActionTokenizer,
+  def from_training(cls, config: Mapping[str, Any], model: vla_lib.VLAConfig, action_tokenizer: Any,
                     stats: Optional[Mapping[str, Any]]) -> "PolicySpec":
     """From the training config (as a dict: train.py's, or an old workdir's meta/config.json),
     the model config, the action tokenizer and the dataset stats."""

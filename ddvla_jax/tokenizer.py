@@ -10,6 +10,19 @@ token index l = h * D + d.
 The tokenizer is a frozen pytree of arrays (so it can be closed over or
 passed into jitted functions) and serializes to JSON so it travels with every
 checkpoint.
+
+Every action head has an action codec of this interface (its `kind` is saved
+with it; `from_dict` is the one dispatch on it):
+
+  kind               "bins" (this K-bin tokenizer) or "fast" (`ddvla_jax.fast.FastTokenizer`)
+  bins               the K-bin tokenizer holding the action q01/q99 (itself here): the
+                     normalization, and the token view figures and diagnostics use
+  model_fields()     the `VLAConfig` fields the codec fixes (vocabulary, block length, head)
+  host_targets(a)    batch entries the jitted step cannot compute, from raw actions
+                     `[B, H, D]` numpy ({} here; FAST's BPE runs on the host)
+  targets(batch, w)  in jit: the training targets and their per-slot weights
+  detokenize_chunk   the decoder's output -> raw actions `[B, H, D]`
+  decode_status      the same and `[B]` bool: which rows decoded (False: the codec's fallback)
 """
 from __future__ import annotations
 
@@ -79,7 +92,13 @@ class ActionTokenizer:
     return cls(low=jnp.asarray(binary_low), high=jnp.asarray(binary_high),
                binary=jnp.asarray(binary), num_bins=int(num_bins))
 
+  kind = "bins"  # the codec interface (module docstring); a class constant, not a field
+
   # ------------------------------------------------------------- properties
+  @property
+  def bins(self) -> "ActionTokenizer":
+    return self
+
   @property
   def action_dim(self) -> int:
     return int(self.low.shape[0])
@@ -159,6 +178,25 @@ class ActionTokenizer:
     """`tokens: [B, H*D] int` -> `[B, H, D] float32` actions."""
     return self.decode(self.unchunk(tokens))
 
+  # ------------------------------------------------------------ codec interface
+  def model_fields(self) -> dict:
+    return {"num_bins": self.num_bins}
+
+  def host_targets(self, actions: np.ndarray) -> dict:
+    return {}
+
+  def decode_status(self, out: jax.Array):
+    """The decoder's output -> (raw actions `[B, H, D]`, decoded `[B]` bool): every output
+    decodes here (FAST's can fail)."""
+    actions = self.detokenize_chunk(out)
+    return actions, jnp.ones(actions.shape[:1], bool)
+
+  def targets(self, batch, step_weights: jax.Array | None = None):
+    """`batch["actions"] [B, H, D]` -> (tokens `[B, L = H*D]` int32, weights `[B, L]` or None);
+    `step_weights [B, H]` (e.g. the real-step mask) repeat over each step's D tokens."""
+    weights = None if step_weights is None else jnp.repeat(step_weights, self.action_dim, axis=1)
+    return self.tokenize_chunk(batch["actions"]), weights
+
   # ---------------------------------------------------------- serialization
   def to_dict(self) -> dict:
     return {"num_bins": self.num_bins, "low": np.asarray(self.low).tolist(),
@@ -184,3 +222,18 @@ class ActionTokenizer:
   @classmethod
   def from_json(cls, s: str) -> "ActionTokenizer":
     return cls.from_dict(json.loads(s))
+
+
+def codec_from_dict(d: dict):
+  """The action codec a saved dict describes: its "kind" (absent: "bins", every workdir
+  written before the other heads)."""
+  kind = d.get("kind", "bins")
+  if kind == "bins":
+    return ActionTokenizer.from_dict(d)
+  if kind == "fast":
+    from ddvla_jax.fast import FastTokenizer  # needs the `tokenizers` library
+    return FastTokenizer.from_dict(d)
+  raise ValueError(f"unknown action tokenizer kind {kind!r}; known: {', '.join(CODEC_KINDS)}")
+
+
+CODEC_KINDS = ("bins", "fast")

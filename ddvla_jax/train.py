@@ -39,8 +39,8 @@ import numpy as np
 
 from ddvla_jax import checkpoints, decoding, sharding, text, train_step as ts
 from ddvla_jax.models import vla as vla_lib
-from ddvla_jax.policy_spec import PolicySpec
-from ddvla_jax.tokenizer import ActionTokenizer
+from ddvla_jax.policy_spec import PolicySpec, codec_for_objective
+from ddvla_jax.tokenizer import ActionTokenizer, codec_from_dict
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file (configs/mjx.py[:PRESET] or configs/libero.py[:PRESET]).",
                                           lock_config=True)
@@ -158,9 +158,25 @@ def prompt_length(cfg, text_tokenizer, instructions) -> int:
   return int(math.ceil((longest + PROMPT_HEADROOM) / 8) * 8)
 
 
-def build_model_config(cfg, text_tokenizer, instructions) -> vla_lib.VLAConfig:
+def build_action_codec(cfg, bins: ActionTokenizer, dataset, workdir: str, resuming: bool):
+  """The action codec of the objective's head (policy_spec.HEADS) on the data's q01/q99 `bins`.
+  FAST's BPE is fitted on every training chunk of `dataset` (a `pipeline.WindowDataset`) at the
+  first start; on resume meta/action_tokenizer.json defines it (a refit need not give the same ids)."""
+  kind = codec_for_objective(cfg.objective.objective)
+  if kind == "bins":
+    return bins
+  if resuming:
+    return codec_from_dict(checkpoints.read_meta(workdir, "action_tokenizer.json"))
+  from ddvla_jax.fast import FastTokenizer
+  o = cfg.objective
+  return FastTokenizer.fit(dataset.action_chunks(), bins, vocab_size=o.fast_vocab_size, scale=o.fast_scale,
+                           max_len=o.fast_max_len)
+
+
+def build_model_config(cfg, text_tokenizer, instructions, codec=None) -> vla_lib.VLAConfig:
   """The network shapes of this run: the preset, resized for the tokenizer's
-  vocabulary and the data's prompts, with the attention mode the objective needs."""
+  vocabulary and the data's prompts, with the attention mode the objective needs
+  and the action block the head's `codec` fixes (its `model_fields`)."""
   m = cfg.model
   base = vla_lib.preset(m.preset)
   dtype = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}.get(m.dtype)
@@ -177,11 +193,13 @@ def build_model_config(cfg, text_tokenizer, instructions) -> vla_lib.VLAConfig:
                       proprio_dim=8 if m.proprio else 0, film=m.film,
                       attention=ts.model_attention(cfg.objective.objective, m.attention),
                       max_prompt_len=prompt_length(cfg, text_tokenizer, instructions),
-                      bos_id=base.bos_id if text_tokenizer.bos_id is None else int(text_tokenizer.bos_id))
+                      bos_id=base.bos_id if text_tokenizer.bos_id is None else int(text_tokenizer.bos_id),
+                      **({} if codec is None else codec.model_fields()))
 
 
 def _token_frequency(src, action_tok: ActionTokenizer) -> np.ndarray:
-  """[D, K] training-set token frequencies, for the decoding-order figure at eval."""
+  """[D, K] training-set token frequencies of the K-bin tokenizer `action_tok`, for the
+  decoding-order figure at eval."""
   from ddvla_jax import figures
   actions = np.concatenate([np.asarray(src.lowdim(i)["action"]) for i in range(len(src))])
   return figures.token_frequency(np.asarray(action_tok.encode(actions)), action_tok.num_bins)
@@ -200,13 +218,14 @@ def _tokenizer_diff(fresh, template: str, instructions):
   return diff
 
 
-def _device_batch(batch: Dict[str, np.ndarray], prompt_ids, prompt_valid, num_views: int) -> Dict[str, np.ndarray]:
+def _device_batch(batch: Dict[str, np.ndarray], prompt_ids, prompt_valid, num_views: int,
+                  codec) -> Dict[str, np.ndarray]:
   idx = batch["instruction_ids"]
   b = idx.shape[0]
   images = batch["images"][:, :num_views]
   return {"images": images, "view_valid": np.ones((b, images.shape[1]), bool), "proprio": batch["proprio"],
           "prompt_ids": prompt_ids[idx], "prompt_valid": prompt_valid[idx], "actions": batch["actions"],
-          "action_pad_mask": batch["action_pad_mask"]}
+          "action_pad_mask": batch["action_pad_mask"], **codec.host_targets(batch["actions"])}
 
 
 # --------------------------------------------------------------------- train
@@ -328,13 +347,14 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
       image_size=base_cfg.image_size or None, filter_noops=cfg.data.filter_noops, seed=cfg.seed,
       num_workers=cfg.data.num_workers)
   stats = iterator.stats
-  action_tok = ActionTokenizer.from_stats(stats["action"]["q01"], stats["action"]["q99"],
-                                          binary_dims=stats["action"].get("gripper_dims", (6,)))
+  bins = ActionTokenizer.from_stats(stats["action"]["q01"], stats["action"]["q99"],
+                                    binary_dims=stats["action"].get("gripper_dims", (6,)))
   fresh_tok = _build_text_tokenizer(cfg, iterator.instructions)
   resuming = os.path.isdir(os.path.join(workdir, checkpoints.META_DIR))
+  action_tok = build_action_codec(cfg, bins, iterator.dataset, workdir, resuming)
   # On resume the saved tokenizer defines the prompt ids (and is compared with the fresh one below).
   text_tok = checkpoints.load_text_tokenizer(workdir) if resuming else fresh_tok
-  model_config = build_model_config(cfg, text_tok, iterator.instructions)
+  model_config = build_model_config(cfg, text_tok, iterator.instructions, action_tok)
   text.check_vocab(text_tok, model_config)
   # The iterator's own episode source: its low-dim data is already parsed (a new one re-reads every record).
   source = getattr(getattr(iterator, "dataset", None), "source", None) or pipeline.as_source(data_path)
@@ -368,7 +388,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
                   "policy.json": PolicySpec.from_training(config_dict, model_config, action_tok, stats).to_dict(),
                   "action_tokenizer.json": action_tok.to_dict(), "norm_stats.json": stats,
                   "dataset.json": dataset,
-                  "token_frequency.json": _token_frequency(source, action_tok).tolist()},
+                  "token_frequency.json": _token_frequency(source, bins).tolist()},
         text_tokenizer=text_tok)
 
   # Params, optimizer and their shardings.
@@ -433,7 +453,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
 
   try:
     for step in range(step0, total):
-      host = _device_batch(next(iterator), prompt_ids, prompt_valid, model_config.num_views)
+      host = _device_batch(next(iterator), prompt_ids, prompt_valid, model_config.num_views, action_tok)
       batch = sharding.shard_batch(host, mesh)
       step_rng = jax.random.fold_in(rng, step)
       if augment_fn is not None:

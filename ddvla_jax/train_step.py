@@ -1,6 +1,6 @@
 """Objectives, optimizer and the jitted train step (paper Eq. "masked_ce").
 
-Three objectives share one network and one step:
+Four objectives share one network and one step (`LOSSES` is the one dispatch):
 
 * `diffusion` (the paper): per example a mask ratio g = gamma(u), u ~ U(0,1),
   n = max(1, round(g L)) action inputs become [MASK]; cross-entropy on the
@@ -11,6 +11,11 @@ Three objectives share one network and one step:
 * `ar` (OpenVLA-style baseline): inputs are the clean tokens shifted right by
   one ([MASK] acts as the start symbol), causal attention over the action
   block, next-token cross-entropy on every position.
+* `fast` (the FAST baseline): `ar` over the FAST codec's BPE tokens
+  (ddvla_jax/fast.py), the loss on the tokens up to and including the end id.
+
+The action codec (ddvla_jax/tokenizer.py) turns the batch into targets, so the
+losses never look at which codec a head uses.
 
 `unmasked_loss_weight` (an option, docs/design.md; default 0) adds a loss on the
 positions that were left unmasked, so the probability that re-masking reads
@@ -27,9 +32,10 @@ import jax.numpy as jnp
 import optax
 
 from ddvla_jax import masking
+from ddvla_jax.policy_spec import HEADS, decoder_for_objective
 from ddvla_jax.tokenizer import ActionTokenizer
 
-OBJECTIVES = ("diffusion", "parallel", "ar")
+OBJECTIVES = tuple(HEADS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +44,9 @@ class ObjectiveConfig:
   schedule: str = "cosine"             # training mask-ratio schedule (diffusion)
   unmasked_loss_weight: float = 0.0
   loss_on_padded_actions: bool = True  # padded chunk ends repeat the last action
+  fast_vocab_size: int = 1024          # fast: BPE vocabulary, DCT scale, token block length (0: fitted)
+  fast_scale: float = 10.0
+  fast_max_len: int = 0
 
   def __post_init__(self):
     if self.objective not in OBJECTIVES:
@@ -53,13 +62,15 @@ def model_attention(objective: str, requested: str) -> str:
   """The attention mode a model trained with `objective` must be built with.
 
   The model config owns the attention mode (training and serving both read
-  it); the AR objective alone needs the causal action block, so it switches
-  the default to `causal` and refuses a contradicting request.
+  it); the objectives decoded left to right (ar, fast) alone need the causal
+  action block, so they switch the default to `causal` and refuse a
+  contradicting request.
   """
-  if objective != "ar":
+  if decoder_for_objective(objective) != "ar":
     return requested
   if requested not in ("causal", "prefix_causal_actions_bidirectional"):
-    raise ValueError(f"objective='ar' trains a causal action block; model.attention={requested!r} contradicts it")
+    raise ValueError(f"objective={objective!r} trains a causal action block; model.attention={requested!r} "
+                     "contradicts it")
   return "causal"
 
 
@@ -170,7 +181,7 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
 def make_action_inputs(cfg: ObjectiveConfig, tokens: jax.Array, rng: jax.Array,
                        mask_id: int) -> Tuple[jax.Array, jax.Array]:
   """Network inputs and loss mask for clean `tokens: [B, L]` under the objective."""
-  if cfg.objective == "ar":
+  if decoder_for_objective(cfg.objective) == "ar":
     start = jnp.full(tokens.shape[:1] + (1,), mask_id, tokens.dtype)
     return jnp.concatenate([start, tokens[:, :-1]], axis=1), jnp.ones(tokens.shape, bool)
   schedule = "constant_one" if cfg.objective == "parallel" else cfg.schedule
@@ -196,30 +207,44 @@ def masked_cross_entropy(logits: jax.Array, targets: jax.Array, loss_mask: jax.A
 ApplyFn = Callable[..., jax.Array]
 
 
-def loss_fn(params, apply_fn: ApplyFn, batch: Dict[str, jax.Array], rng: jax.Array,
-            tokenizer: ActionTokenizer, cfg: ObjectiveConfig):
-  """Loss and metrics for one batch.
+def _step_weights(batch, cfg: ObjectiveConfig):
+  """`[B, H]` float weights of the chunk steps (0 past an episode's end), or None for all."""
+  if cfg.loss_on_padded_actions or "action_pad_mask" not in batch:
+    return None
+  return batch["action_pad_mask"].astype(jnp.float32)
 
-  `apply_fn(params, batch, action_inputs [B, L]) -> logits [B, L, K]`, with the
-  model's own attention mode (see `model_attention`).
-  `batch["actions"]`: [B, H, D] float (raw; tokenized here), optional
-  `batch["action_pad_mask"]` [B, H] bool (True = real step).
-  """
-  tokens = tokenizer.tokenize_chunk(batch["actions"])
+
+def token_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveConfig):
+  """Cross-entropy of the token heads (diffusion, parallel, ar, fast)."""
+  tokens, weights = tokenizer.targets(batch, _step_weights(batch, cfg))
   inputs, loss_mask = make_action_inputs(cfg, tokens, rng, tokenizer.mask_id)
   logits = apply_fn(params, batch, inputs)
-  weights = None
-  if not cfg.loss_on_padded_actions and "action_pad_mask" in batch:
-    d = tokenizer.action_dim
-    weights = jnp.repeat(batch["action_pad_mask"].astype(jnp.float32), d, axis=1)
   loss, acc = masked_cross_entropy(logits, tokens, loss_mask, weights)
   total = loss
-  if cfg.unmasked_loss_weight > 0 and cfg.objective != "ar":
+  if cfg.unmasked_loss_weight > 0 and decoder_for_objective(cfg.objective) == "diffusion":
     unmasked, _ = masked_cross_entropy(logits, tokens, ~loss_mask, weights)
     total = loss + cfg.unmasked_loss_weight * unmasked
   metrics = {"loss": loss, "masked_token_accuracy": acc,
              "mask_ratio": loss_mask.astype(jnp.float32).mean()}
   return total, metrics
+
+
+# objective -> loss; the heads' decoder and codec are policy_spec.HEADS.
+LOSSES = {"diffusion": token_loss, "parallel": token_loss, "ar": token_loss, "fast": token_loss}
+
+
+def loss_fn(params, apply_fn: ApplyFn, batch: Dict[str, jax.Array], rng: jax.Array,
+            tokenizer: ActionTokenizer, cfg: ObjectiveConfig):
+  """Loss and metrics for one batch.
+
+  `apply_fn(params, batch, action_inputs)` -> logits `[B, L, K]`, with the model's own
+  attention mode (see `model_attention`).
+  `batch["actions"]`: [B, H, D] float (raw; the codec makes the targets), optional
+  `batch["action_pad_mask"]` [B, H] bool (True = real step), and what the codec's
+  `host_targets` added (FAST: `action_tokens` [B, L]).
+  `tokenizer`: the head's action codec.
+  """
+  return LOSSES[cfg.objective](params, apply_fn, batch, rng, tokenizer, cfg)
 
 
 def train_step(state: TrainState, batch: Dict[str, jax.Array], rng: jax.Array, *,

@@ -27,9 +27,14 @@ class _Oracle:
     t = self.targets[self.seen:self.seen + b]
     tokens = np.asarray(self.action_tokenizer.tokenize_chunk(jnp.asarray(t)))
     odd = (np.arange(self.seen, self.seen + b) % 2 == 1)[:, None]
-    tokens = np.where(odd, (tokens + 1) % 255, tokens)   # every token of an odd row wrong
+    # Every token of an odd row wrong, the gripper's too (its ids 0 and K-1 swapped: any other id
+    # decodes to one of the two, and the metric reads the decoded actions).
+    binary = np.tile(np.asarray(self.action_tokenizer.binary), self.horizon)
+    wrong = np.where(binary, 255 - tokens, (tokens + 1) % 255)
+    tokens = np.where(odd, wrong, tokens)
     self.seen += b
-    return np.asarray(self.action_tokenizer.detokenize_chunk(jnp.asarray(tokens))), tokens, None
+    actions = np.asarray(self.action_tokenizer.detokenize_chunk(jnp.asarray(tokens)))
+    return (actions, tokens, None) if return_trace else actions
 
 
 def test_heldout_accuracy_scores_exact_bins_per_dim():

@@ -118,6 +118,11 @@ class WindowDataset:
     mask = idx < len(a)
     return a[np.minimum(idx, len(a) - 1)], mask
 
+  def action_chunks(self) -> np.ndarray:
+    """`[N, H, 7]` the raw action chunk of every sample, in index order (what a fitted action
+    codec, e.g. FAST's BPE, is fitted on)."""
+    return np.stack([self.window(int(e), int(p))[0] for e, p in self._index])
+
   def __getitem__(self, i: int) -> dict:
     e, p = (int(v) for v in self._index[int(i)])
     actions, mask = self.window(e, p)

@@ -20,6 +20,8 @@ learned [MASK] at row K) and read out by `action_head` (d -> K, the hidden
 state at action position i gives the logits of token i, no shift). Imported
 from OpenVLA both are initialized from the LLM's rows of the 256 action-bin
 token ids (weights/openvla.py), which equals slicing the LM head.
+`action_tokens` > 0 sets the token block length L independently of H x D (the
+FAST head's fixed maximum of BPE tokens).
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ from ddvla_jax.models import llama as llama_lib
 from ddvla_jax.models import vit as vit_lib
 
 Array = jax.Array
+_OMIT_AT_DEFAULT = {"action_tokens": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,10 +55,13 @@ class VLAConfig:
   bos_id: int = 1
   film: bool = False              # FiLM of vision tokens on the mean prompt embedding
   attention: str = "prefix_causal_actions_bidirectional"
+  action_tokens: int = 0          # token block length L; 0 = H x D (one token per action value)
 
   def __post_init__(self):
     if self.attention not in masking.ATTENTION_MODES:
       raise ValueError(f"attention={self.attention!r} is not one of {masking.ATTENTION_MODES}")
+    if self.action_tokens < 0:
+      raise ValueError(f"action_tokens={self.action_tokens} must be >= 0")
     if self.vision:
       sizes = {(v.image_size, v.image_size // v.patch_size) for v in self.vision}
       if len(sizes) != 1:
@@ -66,7 +72,8 @@ class VLAConfig:
 
   @property
   def action_len(self) -> int:
-    return self.horizon * self.action_dim
+    """L, the slots of the action block: `action_tokens`, or H x D."""
+    return self.action_tokens or self.horizon * self.action_dim
 
   @property
   def image_size(self) -> int:
@@ -90,6 +97,11 @@ class VLAConfig:
 
   def to_dict(self) -> dict:
     d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+    # Fields added with the other action heads are written only when set, so a token-head config
+    # serializes as before and older workdirs' model_config.json still match it on resume.
+    for name, default in _OMIT_AT_DEFAULT.items():
+      if d[name] == default:
+        del d[name]
     d["llm"] = self.llm.to_dict()
     d["vision"] = [v.to_dict() for v in self.vision]
     return d

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ddvla_jax.policy import Policy, generate
+from ddvla_jax.policy import Policy
 
 
 class Overloaded(RuntimeError):
@@ -106,9 +106,7 @@ class Batcher:
     p = self.policy
     proprio = state[None] if p.config.proprio_dim else None
     inputs = p.model_inputs(images[None], proprio, prompt_ids[None], prompt_valid[None])
-    tokens, _ = generate(p.model, params, inputs, jax.random.key(seed), decode_config=p.decode_config,
-                         decoder=p.decoder, attention=p.attention)
-    return p.action_tokenizer.detokenize_chunk(tokens)[0]
+    return p.act(params, inputs, jax.random.key(seed))[0][0]
 
   def _shapes(self, b: int):
     c = self.policy.config
