@@ -8,6 +8,8 @@
   reused by all T action passes.
 * `decode_autoregressive`: left-to-right decoding over L steps with a cache
   carried by the caller's `step_fn` (the AR baseline, and the FAST head).
+* `decode_flow` / `decode_flow_with_prefix`: Euler integration of the flow
+  head's velocity from noise (t = 1) to actions (t = 0) in `steps` steps.
 
 The decoders are model-agnostic: they see the model only as `logits_fn`,
 `actions_fn` or `step_fn`. The [MASK] id is `num_classes` (K), one past the
@@ -401,3 +403,39 @@ def decode_autoregressive(step_fn: Callable[[Any, jax.Array, jax.Array], Tuple[j
   state0 = (jnp.zeros((B, length), jnp.int32), jnp.full((B,), start, jnp.int32), init_carry)
   tokens, _, carry = jax.lax.fori_loop(0, length, body, state0)
   return tokens, carry
+
+
+def decode_flow(velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], rng: jax.Array, *,
+                shape: Tuple[int, int, int], steps: int = 10) -> jax.Array:
+  """Euler sampling of the flow head (train_step's convention: x_1 = noise, x_0 = actions).
+
+  Args:
+    velocity_fn: `(x_t [B, H, D] float32, t [B] float32) -> velocity [B, H, D]`; called (and
+      traced) once, inside the loop body.
+    rng: PRNG key of the starting noise x_1 ~ N(0, I).
+    shape: (B, H, D), static.
+    steps: Euler steps (DecodeConfig.steps); step k goes from t = 1 - k/steps to 1 - (k+1)/steps.
+
+  Returns:
+    the normalized chunk x_0 `[B, H, D]` float32 (unclipped).
+  """
+  _check_positive_int("steps", steps)
+  _check_rng(rng)
+  dt = 1.0 / steps
+
+  def body(k, x):
+    t = jnp.full(shape[:1], 1.0 - k * dt, jnp.float32)
+    v = velocity_fn(x, t)
+    _check_logits("velocity_fn", v, tuple(shape))
+    return x - dt * v.astype(jnp.float32)
+
+  return jax.lax.fori_loop(0, steps, body, jax.random.normal(rng, shape, jnp.float32))
+
+
+def decode_flow_with_prefix(prefix_fn: Callable[[], Any], velocity_fn: Callable[[Any, jax.Array, jax.Array], jax.Array],
+                            rng: jax.Array, *, shape: Tuple[int, int, int], steps: int = 10) -> jax.Array:
+  """`decode_flow` over an exact prefix cache: `prefix_fn() -> cache` once, then
+  `velocity_fn(cache, x_t, t)` the `steps` passes (the cache a loop constant, as in
+  `decode_with_prefix`)."""
+  cache = prefix_fn()
+  return decode_flow(lambda x, t: velocity_fn(cache, x, t), rng, shape=shape, steps=steps)

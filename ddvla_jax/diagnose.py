@@ -57,7 +57,7 @@ def heldout_accuracy(policy, episodes: Sequence[Dict[str, Any]], stride: int = 1
 
   Tokens are the K-bin tokens of the predicted and the target actions (`action_tokenizer.bins`):
   for the K-bin heads the decoded tokens themselves (bin centres re-encode to their bin), and
-  the same measure for the FAST head, whose outputs are not K-bin tokens."""
+  the same measure for the FAST and flow heads, whose outputs are not K-bin tokens."""
   import jax
   images, proprio, instructions, targets, _ = heldout_rows(episodes, policy.horizon, stride)
   tok = policy.action_tokenizer.bins

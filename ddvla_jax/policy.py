@@ -9,10 +9,11 @@
 `generate` is the one function that turns model inputs into the decoder's
 output for every decoder (`SAMPLERS`: discrete diffusion with the exact prefix
 cache, full recompute for `full_bidirectional`, parallel = T 1, random order;
-AR with the KV cache, for the K-bin and the FAST tokens), and the policy's
-action codec turns that output into actions (`Policy.act`). `Policy.infer`,
-the MJX rollouts (`Policy.policy_fn`) and the server's batcher all call
-`Policy.act`, so what is evaluated is what is served.
+AR with the KV cache, for the K-bin and the FAST tokens; Euler steps of the
+flow head over the prefix cache), and the policy's action codec turns that
+output into actions (`Policy.act`). `Policy.infer`, the MJX rollouts
+(`Policy.policy_fn`) and the server's batcher all call `Policy.act`, so what
+is evaluated is what is served.
 """
 from __future__ import annotations
 
@@ -58,21 +59,34 @@ def _sample_autoregressive(apply, args, rng, c, b, decode_config, attention):
   return tokens, None
 
 
+def _sample_flow(apply, args, rng, c, b, decode_config, attention):
+  shape, steps = (b, c.horizon, c.action_dim), decode_config.steps
+  if attention == "full_bidirectional":
+    velocity_fn = lambda x, t: apply(*args, x, "full_bidirectional", time=t)
+    return decoding.decode_flow(velocity_fn, rng, shape=shape, steps=steps), None
+  prefix_fn = lambda: apply(*args, method=vla_lib.VLA.prefix)
+  velocity_fn = lambda st, x, t: apply(st, x, write_cache=False, time=t, method=vla_lib.VLA.actions)[0]
+  return decoding.decode_flow_with_prefix(prefix_fn, velocity_fn, rng, shape=shape, steps=steps), None
+
+
 # decoder kind -> sampler `(apply, model args, rng, VLAConfig, B, DecodeConfig, attention) -> (output, trace)`.
-SAMPLERS = {"diffusion": _sample_diffusion, "ar": _sample_autoregressive}
+SAMPLERS = {"diffusion": _sample_diffusion, "ar": _sample_autoregressive, "flow": _sample_flow}
 
 
 def generate(model: vla_lib.VLA, params, inputs: Dict[str, Array], rng: Array, *,
              decode_config: decoding.DecodeConfig, decoder: str = "diffusion",
              attention: Optional[str] = None):
-  """The decoder's output, action tokens `[B, L]` int32, and its trace (None for AR); the
-  policy's action codec turns the tokens into actions.
+  """The decoder's output and trace (None for AR and flow).
+
+  The output is action tokens `[B, L]` int32 (diffusion, ar) or the flow head's normalized
+  chunk `[B, H, D]` float32; the policy's action codec turns either into actions.
 
   Args:
     inputs: `images [B, V, S, S, 3] uint8`, `view_valid [B, V]`, `proprio [B, P]`
       (normalized), `prompt_ids [B, Tp]`, `prompt_valid [B, Tp]`.
     decoder: `diffusion` (covers parallel T=1 and random order through
-      `decode_config`) or `ar` (left to right, causal action block, cache).
+      `decode_config`), `ar` (left to right, causal action block, cache) or `flow`
+      (`decode_config.steps` Euler steps over the prefix cache).
     attention: the training attention (`full_bidirectional` decodes by full
       recompute, since its prefix sees the actions and has no exact cache).
   """
@@ -105,12 +119,12 @@ class Policy:
     params: network params (plain arrays).
     config: `VLAConfig`.
     action_tokenizer: the action codec (tokenizer.py; holds the action q01/q99): `ActionTokenizer`,
-      or `fast.FastTokenizer`.
+      `ContinuousActions` (flow) or `fast.FastTokenizer`.
     text_tokenizer: a `ddvla_jax.text` tokenizer.
     norm_stats: dataset stats (data/stats.py layout), only to build `normalizer` when that is not given.
     normalizer: the proprio `Normalizer` (the training pipeline's, mask included).
     decode_config: decoder settings (can be replaced per call of `with_decoding`).
-    decoder: `diffusion` or `ar` (policy_spec.HEADS: from the objective it was trained with).
+    decoder: `diffusion`, `ar` or `flow` (policy_spec.HEADS: from the objective it was trained with).
     crop_scale: eval center-crop scale (< 1 when trained with random crops).
     prompt_template: OpenVLA-style template with `{instruction}`.
     source_image_size: side of the camera images it was trained on (MJX demos are rendered at
@@ -275,7 +289,8 @@ class Policy:
     """obs -> actions `[B, H, 7]` float32 numpy (un-normalized bin centers).
 
     `rng` defaults to a fixed key, so repeated calls are deterministic.
-    With `return_trace=True` also returns (the decoder's output, tokens [B, L]; decoder trace).
+    With `return_trace=True` also returns (the decoder's output: tokens [B, L], or the flow
+    head's normalized chunk [B, H, D]; decoder trace).
     With `return_info=True` the prompt report of `check_prompts` comes last, with
     "decode_failures": the rows whose output the codec could not read (decoded to its fallback).
     """

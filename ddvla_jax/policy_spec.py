@@ -6,10 +6,10 @@ never from the training config. Its parts:
 
   model             VLAConfig (network shapes, attention, prompt slots)
   action_tokenizer  the head's action codec (tokenizer.py): ActionTokenizer (action q01/q99, binary
-                    gripper dims, bins) or FastTokenizer (its BPE included);
+                    gripper dims, bins), ContinuousActions (flow) or FastTokenizer (its BPE included);
                     its "kind" key says which (absent: the K-bin tokenizer)
   normalizer        Normalizer of the proprio input (the training pipeline's, mask included), or None
-  decoder           DecoderSpec: which decoder (`diffusion` / `ar`), the attention it decodes with,
+  decoder           DecoderSpec: which decoder (`diffusion` / `ar` / `flow`), the attention it decodes with,
                     and its DecodeConfig
   image             ImageSpec: model input side, eval center-crop scale, camera side trained on
   prompt_template   the OpenVLA-style template around the instruction
@@ -33,11 +33,11 @@ from ddvla_jax.tokenizer import ActionTokenizer, codec_from_dict
 
 SPEC_FORMAT = 1
 SPEC_FILE = "policy.json"
-DECODERS = ("diffusion", "ar")
+DECODERS = ("diffusion", "ar", "flow")
 # The action heads: training objective -> (decoder kind, action codec kind). train_step.LOSSES holds
 # their losses, policy.SAMPLERS the decoders, tokenizer.codec_from_dict the codecs.
 HEADS = {"diffusion": ("diffusion", "bins"), "parallel": ("diffusion", "bins"), "ar": ("ar", "bins"),
-         "fast": ("ar", "fast")}
+         "fast": ("ar", "fast"), "flow": ("flow", "continuous")}
 
 
 def decoder_for_objective(objective: str) -> str:
@@ -55,8 +55,9 @@ def codec_for_objective(objective: str) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class DecoderSpec:
-  """kind: `diffusion` or `ar`; attention: the training attention (`full_bidirectional` decodes by
-  full recompute); settings: `DecodeConfig` (ignored by `ar`)."""
+  """kind: `diffusion`, `ar` or `flow`; attention: the training attention (`full_bidirectional`
+  decodes by full recompute); settings: `DecodeConfig` (ignored by `ar`; `flow` reads `steps`, the
+  Euler steps)."""
   kind: str = "diffusion"
   attention: str = "prefix_causal_actions_bidirectional"
   settings: decoding.DecodeConfig = dataclasses.field(default_factory=decoding.DecodeConfig)
@@ -98,7 +99,7 @@ class ImageSpec:
 class PolicySpec:
   """Equality is of the serialized form (the tokenizer holds arrays)."""
   model: vla_lib.VLAConfig
-  action_tokenizer: Any  # an action codec: ActionTokenizer or fast.FastTokenizer
+  action_tokenizer: Any  # an action codec: ActionTokenizer, ContinuousActions or fast.FastTokenizer
   normalizer: Optional[Normalizer]
   decoder: DecoderSpec
   image: ImageSpec

@@ -14,7 +14,8 @@ checkpoint.
 Every action head has an action codec of this interface (its `kind` is saved
 with it; `from_dict` is the one dispatch on it):
 
-  kind               "bins" (this K-bin tokenizer) or "fast" (`ddvla_jax.fast.FastTokenizer`)
+  kind               "bins" (this K-bin tokenizer), "continuous" (`ContinuousActions`,
+                     the flow head) or "fast" (`ddvla_jax.fast.FastTokenizer`)
   bins               the K-bin tokenizer holding the action q01/q99 (itself here): the
                      normalization, and the token view figures and diagnostics use
   model_fields()     the `VLAConfig` fields the codec fixes (vocabulary, block length, head)
@@ -224,16 +225,55 @@ class ActionTokenizer:
     return cls.from_dict(json.loads(s))
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ContinuousActions(ActionTokenizer):
+  """The flow head's codec: the chunk stays continuous, normalized with the K-bin tokenizer's
+  q01/q99 (the bins themselves are unused). Its targets are the normalized chunk `[B, H, D]`
+  in [-1, 1]; decoding clips to [-1, 1], snaps binary (gripper) dims to -1 / +1 and
+  un-normalizes."""
+  kind = "continuous"
+
+  @property
+  def bins(self) -> ActionTokenizer:
+    return ActionTokenizer(low=self.low, high=self.high, binary=self.binary, num_bins=self.num_bins)
+
+  @classmethod
+  def of(cls, bins: ActionTokenizer) -> "ContinuousActions":
+    return cls(low=bins.low, high=bins.high, binary=bins.binary, num_bins=bins.num_bins)
+
+  def model_fields(self) -> dict:
+    return {"action_head": "flow"}
+
+  def targets(self, batch, step_weights: jax.Array | None = None):
+    """-> (normalized chunk `[B, H, D]` float32, `step_weights [B, H]` or None)."""
+    return self.normalize(batch["actions"]), step_weights
+
+  def detokenize_chunk(self, x: jax.Array) -> jax.Array:
+    """Normalized chunk `[B, H, D]` float -> raw actions `[B, H, D]` float32."""
+    x = jnp.clip(jnp.asarray(x, jnp.float32), -1.0, 1.0)
+    return self.unnormalize(jnp.where(self.binary, jnp.where(x >= 0.0, 1.0, -1.0), x))
+
+  def to_dict(self) -> dict:
+    return dict(super().to_dict(), kind=self.kind)
+
+  @classmethod
+  def from_dict(cls, d: dict) -> "ContinuousActions":
+    return cls.of(ActionTokenizer.from_dict({k: v for k, v in d.items() if k != "kind"}))
+
+
 def codec_from_dict(d: dict):
   """The action codec a saved dict describes: its "kind" (absent: "bins", every workdir
   written before the other heads)."""
   kind = d.get("kind", "bins")
   if kind == "bins":
     return ActionTokenizer.from_dict(d)
+  if kind == "continuous":
+    return ContinuousActions.from_dict(d)
   if kind == "fast":
     from ddvla_jax.fast import FastTokenizer  # needs the `tokenizers` library
     return FastTokenizer.from_dict(d)
   raise ValueError(f"unknown action tokenizer kind {kind!r}; known: {', '.join(CODEC_KINDS)}")
 
 
-CODEC_KINDS = ("bins", "fast")
+CODEC_KINDS = ("bins", "continuous", "fast")

@@ -40,7 +40,7 @@ import numpy as np
 from ddvla_jax import checkpoints, decoding, sharding, text, train_step as ts
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.policy_spec import PolicySpec, codec_for_objective
-from ddvla_jax.tokenizer import ActionTokenizer, codec_from_dict
+from ddvla_jax.tokenizer import ActionTokenizer, ContinuousActions, codec_from_dict
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file (configs/mjx.py[:PRESET] or configs/libero.py[:PRESET]).",
                                           lock_config=True)
@@ -165,6 +165,8 @@ def build_action_codec(cfg, bins: ActionTokenizer, dataset, workdir: str, resumi
   kind = codec_for_objective(cfg.objective.objective)
   if kind == "bins":
     return bins
+  if kind == "continuous":
+    return ContinuousActions.of(bins)
   if resuming:
     return codec_from_dict(checkpoints.read_meta(workdir, "action_tokenizer.json"))
   from ddvla_jax.fast import FastTokenizer
@@ -481,8 +483,8 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
           for k, v in m.items():
             if k != "step":
               writer.add_scalar(f"train/{k}", v, done)
-        bar.set_postfix(loss=f"{m['loss']:.3f}", acc=f"{m['masked_token_accuracy']:.3f}", lr=f"{m['lr']:.2e}",
-                        sps=f"{m['samples_per_s']:.1f}")
+        acc = {"acc": f"{m['masked_token_accuracy']:.3f}"} if "masked_token_accuracy" in m else {}  # token heads
+        bar.set_postfix(loss=f"{m['loss']:.3f}", **acc, lr=f"{m['lr']:.2e}", sps=f"{m['samples_per_s']:.1f}")
       if should_save:
         # loss and grad norm come from the params before this update; the update itself is
         # checked here, so a non-finite step is never written (nor lets `keep` drop a good one).

@@ -1,6 +1,6 @@
 """Objectives, optimizer and the jitted train step (paper Eq. "masked_ce").
 
-Four objectives share one network and one step (`LOSSES` is the one dispatch):
+Five objectives share one network and one step (`LOSSES` is the one dispatch):
 
 * `diffusion` (the paper): per example a mask ratio g = gamma(u), u ~ U(0,1),
   n = max(1, round(g L)) action inputs become [MASK]; cross-entropy on the
@@ -13,6 +13,12 @@ Four objectives share one network and one step (`LOSSES` is the one dispatch):
   block, next-token cross-entropy on every position.
 * `fast` (the FAST baseline): `ar` over the FAST codec's BPE tokens
   (ddvla_jax/fast.py), the loss on the tokens up to and including the end id.
+* `flow` (continuous flow matching, pi0's convention): with t ~ 0.001 + 0.999
+  Beta(1.5, 1) per example and noise n ~ N(0, I), the model sees
+  x_t = t n + (1 - t) a for the normalized chunk a and regresses the velocity
+  u = n - a (MSE); t = 1 is pure noise, and sampling integrates from t = 1 to 0
+  (decoding.decode_flow). Beta(1.5, 1) puts more of the training on the noisy
+  end, where the first sampling steps are.
 
 The action codec (ddvla_jax/tokenizer.py) turns the batch into targets, so the
 losses never look at which codec a head uses.
@@ -36,6 +42,7 @@ from ddvla_jax.policy_spec import HEADS, decoder_for_objective
 from ddvla_jax.tokenizer import ActionTokenizer
 
 OBJECTIVES = tuple(HEADS)
+FLOW_T_BETA = (1.5, 1.0)  # pi0's flow-time distribution: t = 0.001 + 0.999 Beta(1.5, 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,16 +236,31 @@ def token_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveC
   return total, metrics
 
 
+def flow_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveConfig):
+  """Flow-matching MSE of the continuous head (module docstring); weights over chunk steps."""
+  actions, weights = tokenizer.targets(batch, _step_weights(batch, cfg))   # [B, H, D], [B, H] | None
+  rng_t, rng_n = jax.random.split(rng)
+  b = actions.shape[0]
+  t = 0.001 + 0.999 * jax.random.beta(rng_t, *FLOW_T_BETA, (b,), jnp.float32)   # [B]
+  noise = jax.random.normal(rng_n, actions.shape, jnp.float32)
+  x_t = t[:, None, None] * noise + (1.0 - t[:, None, None]) * actions
+  velocity = apply_fn(params, batch, x_t, time=t)                               # [B, H, D]
+  err = jnp.mean(jnp.square(velocity - (noise - actions)), axis=-1)            # [B, H]
+  w = jnp.ones_like(err) if weights is None else weights
+  loss = (err * w).sum() / jnp.maximum(w.sum(), 1.0)
+  return loss, {"loss": loss, "flow_time": t.mean()}
+
+
 # objective -> loss; the heads' decoder and codec are policy_spec.HEADS.
-LOSSES = {"diffusion": token_loss, "parallel": token_loss, "ar": token_loss, "fast": token_loss}
+LOSSES = {"diffusion": token_loss, "parallel": token_loss, "ar": token_loss, "fast": token_loss, "flow": flow_loss}
 
 
 def loss_fn(params, apply_fn: ApplyFn, batch: Dict[str, jax.Array], rng: jax.Array,
             tokenizer: ActionTokenizer, cfg: ObjectiveConfig):
   """Loss and metrics for one batch.
 
-  `apply_fn(params, batch, action_inputs)` -> logits `[B, L, K]`, with the model's own
-  attention mode (see `model_attention`).
+  `apply_fn(params, batch, action_inputs, time=None)` -> logits `[B, L, K]` (velocity
+  `[B, H, D]` for flow), with the model's own attention mode (see `model_attention`).
   `batch["actions"]`: [B, H, D] float (raw; the codec makes the targets), optional
   `batch["action_pad_mask"]` [B, H] bool (True = real step), and what the codec's
   `host_targets` added (FAST: `action_tokens` [B, L]).
@@ -276,7 +298,7 @@ def make_train_step(apply_fn: ApplyFn, tokenizer: ActionTokenizer, cfg: Objectiv
 def vla_apply_fn(model) -> ApplyFn:
   """Adapts a `models.vla.VLA` module to the `apply_fn` signature above (the
   attention mask is the one `model.config.attention` names)."""
-  def apply(params, batch, action_inputs):
+  def apply(params, batch, action_inputs, time=None):
     return model.apply({"params": params}, batch["images"], batch["view_valid"], batch["proprio"],
-                       batch["prompt_ids"], batch["prompt_valid"], action_inputs)
+                       batch["prompt_ids"], batch["prompt_valid"], action_inputs, time=time)
   return apply

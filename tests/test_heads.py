@@ -1,4 +1,4 @@
-"""The FAST action head: codec round trip, save/load, loss, decoder, Policy."""
+"""The FAST and continuous flow-matching action heads: codec round trips, losses, samplers, Policy."""
 import json
 
 import jax
@@ -13,7 +13,7 @@ from ddvla_jax.models import llama as llama_lib
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.policy import Policy, generate
 from ddvla_jax.policy_spec import DecoderSpec, ImageSpec, PolicySpec
-from ddvla_jax.tokenizer import ActionTokenizer, codec_from_dict
+from ddvla_jax.tokenizer import ActionTokenizer, ContinuousActions, codec_from_dict
 
 H = 8
 
@@ -80,11 +80,13 @@ def test_fast_tokenizer_save_load_and_the_policy_spec(fast_tok):
                     image=ImageSpec(size=0))
   again = PolicySpec.from_dict(json.loads(json.dumps(spec.to_dict())))
   assert again == spec and again.action_tokenizer == tok
-  # An old K-bin dict has no kind.
+  # The other codecs: an old K-bin dict has no kind; the flow head's says "continuous".
   bins = tok.bins
   assert "kind" not in bins.to_dict() and type(codec_from_dict(bins.to_dict())) is ActionTokenizer
+  flow = ContinuousActions.of(bins)
+  assert type(codec_from_dict(flow.to_dict())) is ContinuousActions
   assert vla_lib.VLAConfig.from_dict(cfg.to_dict()) == cfg
-  assert "action_tokens" not in vla_lib.VLAConfig(llm=cfg.llm).to_dict()  # old model_config.json unchanged
+  assert "action_head" not in vla_lib.VLAConfig(llm=cfg.llm).to_dict()  # old model_config.json unchanged
 
 
 # ------------------------------------------------------------------ training and decoding
@@ -119,12 +121,30 @@ def _inputs(prompts):
 
 
 @pytest.fixture(scope="module")
+def flow_run():
+  """(codec, config, model, params, losses, prompts, actions) of a flow head trained on the task."""
+  codec = ContinuousActions.of(ActionTokenizer.from_stats(-np.ones(7), np.ones(7)))
+  return (codec,) + _train("flow", codec, steps=300)
+
+
+@pytest.fixture(scope="module")
 def fast_run():
   """The same for the FAST head (its BPE fitted on the task's chunks and some smooth ones)."""
   prompts, actions = tts._task()
   bins = ActionTokenizer.from_stats(-np.ones(7), np.ones(7))
   codec = FastTokenizer.fit(np.concatenate([actions, _smooth_chunks(200, tts.H)]), bins, vocab_size=256)
   return (codec,) + _train("fast", codec, steps=120)
+
+
+def test_flow_loss_falls_and_the_euler_sampler_reaches_the_targets(flow_run):
+  codec, cfg, model, params, losses, prompts, actions = flow_run
+  assert np.mean(losses[-20:]) < 0.2 * np.mean(losses[:10])
+  out, _ = jax.jit(lambda p: generate(model, p, _inputs(prompts), jax.random.key(0), decoder="flow",
+                                      decode_config=decoding.DecodeConfig(steps=10)))(params)
+  a, ok = codec.decode_status(out)
+  err = np.abs(np.asarray(a) - actions)[..., :6].mean()
+  assert bool(np.all(ok)) and err < 0.25 * np.abs(actions[..., :6]).mean(), err  # the zero chunk: 1.0x
+  np.testing.assert_array_equal(np.asarray(a)[..., 6], actions[..., 6])
 
 
 def test_fast_objective_learns_and_decodes_the_chunks(fast_run):
@@ -138,14 +158,28 @@ def test_fast_objective_learns_and_decodes_the_chunks(fast_run):
   assert np.abs(np.asarray(a) - actions)[sel].max() <= codec.error_bound + 1e-6
 
 
+def test_flow_sampler_with_the_prefix_cache_equals_full_recompute(flow_run):
+  """Padded prompts included: the cached passes see exactly the sequence a full pass sees."""
+  codec, cfg, model, params, _, prompts, _ = flow_run
+  inputs = dict(_inputs(prompts[:3]), prompt_valid=jnp.asarray(np.arange(tts.PROMPT)[None] < np.array([[4], [2], [1]])))
+  dcfg = decoding.DecodeConfig(steps=10)
+  cached, trace = generate(model, params, inputs, jax.random.key(3), decoder="flow", decode_config=dcfg)
+  args = [inputs[k] for k in ("images", "view_valid", "proprio", "prompt_ids", "prompt_valid")]
+  full = decoding.decode_flow(lambda x, t: model.apply({"params": params}, *args, x, time=t), jax.random.key(3),
+                              shape=(3, tts.H, 7), steps=10)
+  assert trace is None and cached.shape == (3, tts.H, 7)
+  np.testing.assert_allclose(np.asarray(cached), np.asarray(full), atol=1e-5)
+
+
 # ------------------------------------------------------------------ Policy
 INSTR = ["pick up the red block", "open the drawer"]
 
 
 @pytest.mark.filterwarnings("ignore:prompt 0 has")  # the task's 4 prompt slots cut the instructions
-def test_policy_infer_and_spec_round_trip(fast_run):
-  codec, cfg, _, params = fast_run[:4]
-  decoder = "ar"
+@pytest.mark.parametrize("head", ["fast", "flow"])
+def test_policy_infer_and_spec_round_trip(head, fast_run, flow_run):
+  codec, cfg, _, params = (fast_run if head == "fast" else flow_run)[:4]
+  decoder = {"fast": "ar", "flow": "flow"}[head]
   spec = PolicySpec(model=cfg, action_tokenizer=codec, normalizer=None,
                     decoder=DecoderSpec(kind=decoder, attention=cfg.attention, settings=decoding.DecodeConfig(steps=10)),
                     image=ImageSpec(size=0))
@@ -155,7 +189,7 @@ def test_policy_infer_and_spec_round_trip(fast_run):
   a, out, _, info = policy.infer(obs, return_trace=True, return_info=True)
   assert a.shape == (2, tts.H, 7) and a.dtype == np.float32 and np.all(np.abs(a) <= 1.0)
   assert set(np.unique(a[..., 6])) <= {-1.0, 0.0, 1.0}  # 0.0: a FAST row that failed to decode
-  assert out.shape == (2, codec.max_len)
+  assert out.shape == ((2, codec.max_len) if head == "fast" else (2, tts.H, 7))
   assert all(np.all(a[i] == 0.0) for i in info["decode_failures"])
   assert policy.spec == spec
   np.testing.assert_array_equal(a, policy.infer(obs))
@@ -163,7 +197,7 @@ def test_policy_infer_and_spec_round_trip(fast_run):
 
 # ------------------------------------------------------------------ end to end
 @pytest.mark.slow  # a tiny training run and an MJX eval compile per head (minutes on 2 cores)
-@pytest.mark.parametrize("head", ["fast"])
+@pytest.mark.parametrize("head", ["fast", "flow"])
 def test_train_then_policy_and_mjx_eval_from_the_workdir(head, tmp_path, tiny_dataset, tiny_args, jax_cache_env):
   """`configs/libero.py:tiny,HEAD` trains, its workdir alone serves `Policy.infer`, and the MJX eval
   runs it (python -m ddvla_jax.eval), the codec coming from meta/ and policy.json."""
@@ -176,7 +210,8 @@ def test_train_then_policy_and_mjx_eval_from_the_workdir(head, tmp_path, tiny_da
   args[0] += f",{head}"  # configs/libero.py:tiny,HEAD
   run_module("ddvla_jax.train", *args, env=jax_cache_env)
   spec = PolicySpec.load(str(wd))
-  assert spec.action_tokenizer.kind == "fast" and spec.decoder.kind == "ar"
+  assert spec.action_tokenizer.kind == {"fast": "fast", "flow": "continuous"}[head]
+  assert spec.decoder.kind == {"fast": "ar", "flow": "flow"}[head]
   saved = checkpoints.read_meta(str(wd), "action_tokenizer.json")
   assert codec_from_dict(saved).to_dict() == spec.action_tokenizer.to_dict()
   policy = Policy.from_checkpoint(str(wd))

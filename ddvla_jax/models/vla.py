@@ -20,8 +20,13 @@ learned [MASK] at row K) and read out by `action_head` (d -> K, the hidden
 state at action position i gives the logits of token i, no shift). Imported
 from OpenVLA both are initialized from the LLM's rows of the 256 action-bin
 token ids (weights/openvla.py), which equals slicing the LM head.
-`action_tokens` > 0 sets the token block length L independently of H x D (the
-FAST head's fixed maximum of BPE tokens).
+
+`action_head="flow"` (the continuous flow-matching head, pi0-style) replaces
+both: the action block is H continuous tokens, embedded as
+`action_in(x_t) + time_out(swish(time_in(sincos(t))))` (x_t `[B, H, D]` the
+noisy normalized chunk, t `[B]` the flow time) and read out by `action_out`
+(d -> D, the velocity). `action_tokens` > 0 sets the token block length L independently of
+H x D (the FAST head's fixed maximum of BPE tokens).
 """
 from __future__ import annotations
 
@@ -38,7 +43,8 @@ from ddvla_jax.models import llama as llama_lib
 from ddvla_jax.models import vit as vit_lib
 
 Array = jax.Array
-_OMIT_AT_DEFAULT = {"action_tokens": 0}
+ACTION_HEADS = ("tokens", "flow")
+_OMIT_AT_DEFAULT = {"action_head": "tokens", "action_tokens": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,13 +61,16 @@ class VLAConfig:
   bos_id: int = 1
   film: bool = False              # FiLM of vision tokens on the mean prompt embedding
   attention: str = "prefix_causal_actions_bidirectional"
+  action_head: str = "tokens"     # "tokens" (K-way logits per slot) | "flow" (H continuous tokens, velocity)
   action_tokens: int = 0          # token block length L; 0 = H x D (one token per action value)
 
   def __post_init__(self):
     if self.attention not in masking.ATTENTION_MODES:
       raise ValueError(f"attention={self.attention!r} is not one of {masking.ATTENTION_MODES}")
-    if self.action_tokens < 0:
-      raise ValueError(f"action_tokens={self.action_tokens} must be >= 0")
+    if self.action_head not in ACTION_HEADS:
+      raise ValueError(f"action_head={self.action_head!r} is not one of {ACTION_HEADS}")
+    if self.action_tokens < 0 or (self.action_tokens and self.action_head == "flow"):
+      raise ValueError(f"action_tokens={self.action_tokens} must be >= 0 (and 0 with the flow head)")
     if self.vision:
       sizes = {(v.image_size, v.image_size // v.patch_size) for v in self.vision}
       if len(sizes) != 1:
@@ -72,7 +81,9 @@ class VLAConfig:
 
   @property
   def action_len(self) -> int:
-    """L, the slots of the action block: `action_tokens`, or H x D."""
+    """L, the slots of the action block: H (flow), `action_tokens`, or H x D."""
+    if self.action_head == "flow":
+      return self.horizon
     return self.action_tokens or self.horizon * self.action_dim
 
   @property
@@ -155,12 +166,20 @@ class VLA(nn.Module):
     if c.film and c.vision:
       self.film_proj = nn.Dense(2 * d, dtype=dt, param_dtype=pdt, kernel_init=nn.with_logical_partitioning(
           nn.initializers.zeros, ("embed_in", "embed")))
-    self.action_embed = self.param(
-        "action_embed", nn.with_logical_partitioning(nn.initializers.normal(0.02), ("action_vocab", "embed")),
-        (c.num_bins + 1, d), pdt)
-    self.action_head = nn.Dense(
-        c.num_bins, use_bias=False, dtype=dt, param_dtype=pdt,
-        kernel_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("embed", "action_vocab")))
+    if c.action_head == "flow":
+      dense = lambda n, name, axes: nn.Dense(n, dtype=dt, param_dtype=pdt, name=name, kernel_init=(
+          nn.with_logical_partitioning(nn.initializers.lecun_normal(), axes)))
+      self.action_in = dense(d, "action_in", ("action_vocab", "embed"))
+      self.time_in = dense(d, "time_in", ("embed_in", "embed"))
+      self.time_out = dense(d, "time_out", ("embed_in", "embed"))
+      self.action_out = dense(c.action_dim, "action_out", ("embed", "action_vocab"))
+    else:
+      self.action_embed = self.param(
+          "action_embed", nn.with_logical_partitioning(nn.initializers.normal(0.02), ("action_vocab", "embed")),
+          (c.num_bins + 1, d), pdt)
+      self.action_head = nn.Dense(
+          c.num_bins, use_bias=False, dtype=dt, param_dtype=pdt,
+          kernel_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("embed", "action_vocab")))
 
   # --------------------------------------------------------------- prefix
   def _vision_tokens(self, images: Array, view_valid: Array) -> Array:
@@ -199,16 +218,25 @@ class VLA(nn.Module):
     valids.append(prompt_valid.astype(bool))
     return jnp.concatenate(parts, axis=1), jnp.concatenate(valids, axis=1)
 
-  def embed_actions(self, tokens: Array) -> Array:
-    """tokens: [B, n] int32 in [0, K] (K = [MASK]) -> [B, n, d]."""
-    return jnp.take(self.action_embed, tokens, axis=0).astype(self.config.llm.dtype)
+  def embed_actions(self, tokens: Array, time: Optional[Array] = None) -> Array:
+    """Token head: tokens [B, n] int32 in [0, K] (K = [MASK]) -> [B, n, d].
+    Flow head: tokens = x_t [B, H, D] float (noisy normalized chunk), time t [B] -> [B, H, d]."""
+    dt = self.config.llm.dtype
+    if self.config.action_head != "flow":
+      return jnp.take(self.action_embed, tokens, axis=0).astype(dt)
+    if time is None:
+      raise ValueError("the flow head needs the flow time t [B] with its noisy actions")
+    temb = self.time_out(nn.swish(self.time_in(sincos_embedding(time, self.config.llm.hidden_size).astype(dt))))
+    return self.action_in(tokens.astype(dt)) + temb[:, None]
 
   def _head(self, hidden: Array) -> Array:
-    return self.action_head(hidden).astype(jnp.float32)
+    """hidden [B, n, d] -> logits [B, n, K] (tokens) or velocity [B, H, D] (flow), float32."""
+    out = self.action_out if self.config.action_head == "flow" else self.action_head
+    return out(hidden).astype(jnp.float32)
 
   # ------------------------------------------------------------ public API
   def __call__(self, images, view_valid, proprio, prompt_ids, prompt_valid, action_tokens,
-               attention: Optional[str] = None) -> Array:
+               attention: Optional[str] = None, time: Optional[Array] = None) -> Array:
     """One full pass (training, or decoding without a cache).
 
     Args:
@@ -216,17 +244,18 @@ class VLA(nn.Module):
       view_valid: [B, V] bool.
       proprio: [B, P] float32 (normalized; ignored when proprio_dim == 0).
       prompt_ids: [B, Tp] int32, prompt_valid: [B, Tp] bool.
-      action_tokens: [B, L] int32 in [0, K].
+      action_tokens: [B, L] int32 in [0, K]; flow head: x_t [B, H, D] float.
       attention: override of config.attention (the AR objective uses causal).
+      time: flow head only, t [B] float in [0, 1].
     Returns:
-      action logits [B, L, K] float32.
+      action logits [B, L, K] float32; flow head: velocity [B, H, D] float32.
     """
     c = self.config
     mode = attention or c.attention
     pre, pre_valid = self._prefix_embeddings(images, view_valid, proprio, prompt_ids, prompt_valid)
     b, p = pre_valid.shape
     l = action_tokens.shape[1]
-    x = jnp.concatenate([pre, self.embed_actions(action_tokens)], axis=1)
+    x = jnp.concatenate([pre, self.embed_actions(action_tokens, time)], axis=1)
     valid = jnp.concatenate([pre_valid, jnp.ones((b, l), bool)], axis=1)
     seg = jnp.concatenate([jnp.zeros((b, p), jnp.int32), jnp.ones((b, l), jnp.int32)], axis=1)
     positions = jnp.maximum(jnp.cumsum(valid, axis=1) - 1, 0).astype(jnp.int32)
@@ -260,30 +289,31 @@ class VLA(nn.Module):
             "next_position": pre_valid.sum(axis=1).astype(jnp.int32)}
 
   def actions(self, state, action_tokens: Array, start: int | Array = 0,
-              attention: Optional[str] = None, write_cache: bool = True):
+              attention: Optional[str] = None, write_cache: bool = True, time: Optional[Array] = None):
     """Action pass over the cached prefix.
 
     Args:
       state: the dict from `prefix()`.
       action_tokens: [B, n] int32 tokens for action slots [start, start + n).
-        Discrete diffusion passes all L (start = 0) each step; AR passes one.
+        Discrete diffusion passes all L (start = 0) each step; AR passes one;
+        the flow head passes x_t [B, H, D] float with `time` t [B].
       start: first action slot (static or traced scalar).
       attention: `prefix_causal_actions_bidirectional` (default) or `causal`.
       write_cache: False = read-only pass (bidirectional, start = 0): the
         tokens attend to the prefix cache and to themselves and nothing is
         written, so a decode loop closing over the cache never copies it.
     Returns:
-      (logits [B, n, K] float32, new state; with write_cache the slots are written).
+      (logits [B, n, K] float32 or velocity [B, H, D], new state; with write_cache the slots are written).
     """
     c = self.config
     mode = attention or c.attention
     if mode == "full_bidirectional":
       raise ValueError("attention='full_bidirectional' has no exact prefix cache; decode with full passes")
-    b, n = action_tokens.shape
+    b, n = action_tokens.shape[:2]
     pre_valid = state["prefix_valid"]
     p = pre_valid.shape[1]
     positions = (state["next_position"][:, None] + start + jnp.arange(n)[None]).astype(jnp.int32)
-    embeds = self.embed_actions(action_tokens)
+    embeds = self.embed_actions(action_tokens, time)
     if not write_cache:
       if mode != "prefix_causal_actions_bidirectional":
         raise ValueError(f"write_cache=False supports the bidirectional action block only; got attention={mode!r}")
@@ -311,19 +341,34 @@ def init_params(config: VLAConfig, rng: Array, batch_size: int = 1):
   """Random params (boxed with logical partitioning metadata) for `config`."""
   model = VLA(config)
   dummy = dummy_inputs(config, batch_size)
-  return model.init(rng, *dummy)["params"]
+  time = jnp.zeros((batch_size,), jnp.float32) if config.action_head == "flow" else None
+  return model.init(rng, *dummy, time=time)["params"]
 
 
 def dummy_inputs(config: VLAConfig, batch_size: int = 1):
-  """Zero inputs of the right shapes for `VLA.__call__`/`init`."""
+  """Zero inputs of the right shapes for `VLA.__call__`/`init` (the action input is
+  `[B, L]` int32 tokens, or `[B, H, D]` float32 for the flow head)."""
   c = config
   s = max(c.image_size, 1)
+  actions = (jnp.zeros((batch_size, c.horizon, c.action_dim), jnp.float32) if c.action_head == "flow"
+             else jnp.zeros((batch_size, c.action_len), jnp.int32))
   return (jnp.zeros((batch_size, c.num_views, s, s, 3), jnp.uint8),
           jnp.ones((batch_size, c.num_views), bool),
           jnp.zeros((batch_size, max(c.proprio_dim, 1)), jnp.float32),
           jnp.zeros((batch_size, c.max_prompt_len), jnp.int32),
           jnp.ones((batch_size, c.max_prompt_len), bool),
-          jnp.zeros((batch_size, c.action_len), jnp.int32))
+          actions)
+
+
+def sincos_embedding(t: Array, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> Array:
+  """t [B] float in [0, 1] -> [B, dim] float32 sine-cosine features (pi0's periods: a flow
+  time in [0, 1] spans the geometric range [min_period, max_period])."""
+  if dim % 2:
+    raise ValueError(f"the time embedding needs an even width; got {dim}")
+  frac = jnp.linspace(0.0, 1.0, dim // 2)
+  period = min_period * (max_period / min_period) ** frac
+  angle = (2.0 * jnp.pi / period)[None] * jnp.asarray(t, jnp.float32)[:, None]
+  return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
 
 
 # --------------------------------------------------------------------- presets
