@@ -306,8 +306,10 @@ class Policy:
     out += (info,) if return_info else ()
     return out if len(out) > 1 else out[0]
 
-  def policy_fn(self, instructions: Sequence[str], params=None) -> Callable[[Dict[str, Array], Array], Array]:
-    """A pure `(obs {"images", "proprio"}, rng) -> actions [B, H, 7]` for jitted rollouts.
+  def policy_fn(self, instructions: Sequence[str], params=None,
+                with_status: bool = False) -> Callable[[Dict[str, Array], Array], Any]:
+    """A pure `(obs {"images", "proprio"}, rng) -> actions [B, H, 7]` for jitted rollouts
+    (`with_status`: `(actions, decoded [B] bool)`, see `act`; envs.rollout counts the failures).
 
     Instructions (strings cannot enter jit) are tokenized once here. Inside a jitted
     rollout pass the params in as `params` (the jitted function's argument): closed-over
@@ -319,7 +321,8 @@ class Policy:
     params = self.params if params is None else params
 
     def fn(obs, rng):
-      return self.act(params, self.model_inputs(obs["images"], obs.get("proprio"), ids, valid), rng)[0]
+      actions, ok, _, _ = self.act(params, self.model_inputs(obs["images"], obs.get("proprio"), ids, valid), rng)
+      return (actions, ok) if with_status else actions
     return fn
 
   # ---------------------------------------------------------- the spec

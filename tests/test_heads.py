@@ -224,3 +224,36 @@ def test_train_then_policy_and_mjx_eval_from_the_workdir(head, tmp_path, tiny_da
              "--max_steps=4", f"--out={out}", "--nofigure", env=jax_cache_env)
   r = results_lib.read_results(str(out / "results.json"))
   assert r["episodes"] == 2 and r["decoder"]["decoder"] == spec.decoder.kind
+  assert r["decode_failures"] == sum(t["decode_failures"] for t in r["tasks"]) >= 0  # always 0 but for FAST
+
+
+def test_rollout_counts_the_chunks_that_did_not_decode():
+  """envs.rollout with an `(actions, decoded)` policy (Policy.policy_fn(with_status=True)) counts
+  the chunks that did not decode while the episode ran; a plain policy counts none."""
+  import flax
+  from ddvla_jax.envs import suite as suite_lib
+
+  @flax.struct.dataclass
+  class State:
+    task_ids: jax.Array
+    obs: dict
+    done: jax.Array
+    success: jax.Array
+    steps: jax.Array
+
+  class Env:  # episode 1 ends after its first step, episode 0 runs on
+    def reset(self, rng, task_ids, init_ids):
+      z = jnp.zeros(2, jnp.int32)
+      return State(task_ids=z, obs={}, done=z > 0, success=z > 0, steps=z)
+
+    def step(self, state, action):
+      steps = state.steps + 1
+      return state.replace(done=steps >= jnp.array([100, 1]), steps=steps)
+
+  ids = np.zeros(2, np.int32)
+  failing = lambda obs, rng: (jnp.zeros((2, 2, 7)), jnp.array([False, False]))
+  out = suite_lib.rollout(Env(), failing, jax.random.key(0), ids, ids, chunk=2, max_steps=6)
+  assert np.asarray(out["decode_failures"]).tolist() == [3, 1]  # 6 steps / chunk 2; episode 1 planned once
+  plain = suite_lib.rollout(Env(), lambda obs, rng: jnp.zeros((2, 2, 7)), jax.random.key(0), ids, ids, chunk=2,
+                            max_steps=6)
+  assert np.asarray(plain["decode_failures"]).tolist() == [0, 0]

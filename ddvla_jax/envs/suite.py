@@ -394,10 +394,13 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
             replan: int | None = None, max_steps: int | None = None, return_frames: bool = False):
   """Runs policy + env for max_steps control steps inside one lax.scan.
 
-  policy_fn(obs, rng) -> actions [B, chunk, 7]; it is called every `replan`
-  steps (default: chunk) and its chunk executed open loop. Finished episodes
-  freeze (env.step keeps done envs unchanged). Returns a dict with success
-  [B], done [B], steps [B], state, and frames [T, B, V, H, W, 3] if asked.
+  policy_fn(obs, rng) -> actions [B, chunk, 7], or (actions, decoded [B] bool)
+  for a policy whose output can fail to decode (the FAST head); it is called
+  every `replan` steps (default: chunk) and its chunk executed open loop.
+  Finished episodes freeze (env.step keeps done envs unchanged). Returns a dict
+  with success [B], done [B], steps [B], decode_failures [B] int32 (chunks
+  planned for a running episode that did not decode; 0 for a plain policy),
+  state, and frames [T, B, V, H, W, 3] if asked.
   """
   replan = chunk if replan is None else int(replan)
   if not 1 <= replan <= chunk:
@@ -410,23 +413,24 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   B = state.task_ids.shape[0]
 
   def body(carry, t):
-    state, rng, buf = carry
+    state, rng, buf, failures = carry
     rng, key = jax.random.split(rng)
 
     def plan(_):
-      a = policy_fn(state.obs, key)
+      out = policy_fn(state.obs, key)
+      a, decoded = out if isinstance(out, tuple) else (out, jnp.ones((B,), bool))
       if a.shape != (B, chunk, ACTION_DIM):
         raise ValueError(f"policy_fn must return [B, chunk, 7] = ({B}, {chunk}, 7), got {a.shape}")
-      return a.astype(jnp.float32)
+      return a.astype(jnp.float32), failures + (~decoded & ~state.done).astype(jnp.int32)
 
-    buf = jax.lax.cond(t % replan == 0, plan, lambda _: buf, None)
+    buf, failures = jax.lax.cond(t % replan == 0, plan, lambda _: (buf, failures), None)
     new = env.step(state, buf[:, t % replan])
     frames = new.obs["images"] if return_frames else None
-    return (new, rng, buf), frames
+    return (new, rng, buf, failures), frames
 
-  buf0 = jnp.zeros((B, chunk, ACTION_DIM), jnp.float32)
-  (state, _, _), frames = jax.lax.scan(body, (state, rng, buf0), jnp.arange(max_steps))
-  out = dict(success=state.success, done=state.done, steps=state.steps, state=state)
+  carry0 = (state, rng, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
+  (state, _, _, failures), frames = jax.lax.scan(body, carry0, jnp.arange(max_steps))
+  out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
   if return_frames:
     out["frames"] = frames
   return out

@@ -9,8 +9,9 @@ policy inference and env steps inside one jitted `lax.scan` (envs.rollout), acti
 chunks executed open-loop for H steps (`--replan` for fewer). With several devices the
 episodes are split over them. The env renders at the camera size the policy was trained
 on (`policy.source_image_size`). Writes `OUT/results.json` (the shared schema of
-`ddvla_jax.evaluation.results`, plus `compile_time_s`, `num_devices` and per-task
-`success_by_init`), prints the table, and optionally rollout videos and the
+`ddvla_jax.evaluation.results`, plus `compile_time_s`, `num_devices`, per-task
+`success_by_init`, and `decode_failures` in total and per task: chunks the policy's
+codec could not decode, 0 but for the FAST head), prints the table, and optionally rollout videos and the
 decoding-order figure. `--suite=all` also writes `all_step<N>.json`
 ({"suites": {name: results}, "success_rate": mean}).
 """
@@ -86,24 +87,28 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   t0 = time.perf_counter()
   if key not in cache:
     # The params are an argument, not a closed-over constant (see Policy.policy_fn).
-    run = jax.jit(lambda p, r, t, i: envs.rollout(env, policy.policy_fn(instructions, params=p), r, t, i,
-                                                 chunk=policy.horizon, replan=replan, max_steps=max_steps,
-                                                 return_frames=False))
+    run = jax.jit(lambda p, r, t, i: envs.rollout(env, policy.policy_fn(instructions, params=p, with_status=True),
+                                                 r, t, i, chunk=policy.horizon, replan=replan,
+                                                 max_steps=max_steps, return_frames=False))
     cache[key] = run.lower(policy.params, rng, tids_d, iids_d).compile()
   compiled = cache[key]
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
   out = compiled(policy.params, rng, tids_d, iids_d)
   success = np.asarray(jax.device_get(out["success"]))                                 # [N] bool
+  failures = np.asarray(jax.device_get(out["decode_failures"]))                        # [N] int
   wall = time.perf_counter() - t0
   tasks = []
   for t in task_list:
     sel = tids == t
     # success_by_init: per init state (ids 0..n-1), to check that success does not hinge on the index
     tasks.append(results_lib.task_row(t, env.task_names[t], instructions[int(np.argmax(sel))], success[sel],
-                                      success_by_init=success[sel].astype(int).tolist()))
+                                      success_by_init=success[sel].astype(int).tolist(),
+                                      decode_failures=int(failures[sel].sum())))
   result = {"benchmark": "mjx", "suite": suite, "perturbation": perturbation, "tasks": tasks,
             "success_rate": float(success.mean()), "episodes": int(len(success)),
+            # chunks the codec could not decode (FAST; executed as its fallback): always 0 for the other heads
+            "decode_failures": int(failures.sum()),
             "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))}, "decoder": decoder_info(policy),
             "checkpoint_step": policy.step, "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
             "compile_time_s": compile_s, "date": datetime.date.today().isoformat()}
