@@ -1,6 +1,6 @@
 """Objectives, optimizer and the jitted train step (paper Eq. "masked_ce").
 
-Three objectives share one network and one step:
+Five objectives share one network and one step (`LOSSES` is the one dispatch):
 
 * `diffusion` (the paper): per example a mask ratio g = gamma(u), u ~ U(0,1),
   n = max(1, round(g L)) action inputs become [MASK]; cross-entropy on the
@@ -11,6 +11,17 @@ Three objectives share one network and one step:
 * `ar` (OpenVLA-style baseline): inputs are the clean tokens shifted right by
   one ([MASK] acts as the start symbol), causal attention over the action
   block, next-token cross-entropy on every position.
+* `fast` (the FAST baseline): `ar` over the FAST codec's BPE tokens
+  (ddvla_jax/fast.py), the loss on the tokens up to and including the end id.
+* `flow` (continuous flow matching, pi0's convention): with t ~ 0.001 + 0.999
+  Beta(1.5, 1) per example and noise n ~ N(0, I), the model sees
+  x_t = t n + (1 - t) a for the normalized chunk a and regresses the velocity
+  u = n - a (MSE); t = 1 is pure noise, and sampling integrates from t = 1 to 0
+  (decoding.decode_flow). Beta(1.5, 1) puts more of the training on the noisy
+  end, where the first sampling steps are.
+
+The action codec (ddvla_jax/tokenizer.py) turns the batch into targets, so the
+losses never look at which codec a head uses.
 
 `unmasked_loss_weight` (an option, docs/design.md; default 0) adds a loss on the
 positions that were left unmasked, so the probability that re-masking reads
@@ -27,9 +38,11 @@ import jax.numpy as jnp
 import optax
 
 from ddvla_jax import masking
+from ddvla_jax.policy_spec import HEADS, decoder_for_objective
 from ddvla_jax.tokenizer import ActionTokenizer
 
-OBJECTIVES = ("diffusion", "parallel", "ar")
+OBJECTIVES = tuple(HEADS)
+FLOW_T_BETA = (1.5, 1.0)  # pi0's flow-time distribution: t = 0.001 + 0.999 Beta(1.5, 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +51,9 @@ class ObjectiveConfig:
   schedule: str = "cosine"             # training mask-ratio schedule (diffusion)
   unmasked_loss_weight: float = 0.0
   loss_on_padded_actions: bool = True  # padded chunk ends repeat the last action
+  fast_vocab_size: int = 1024          # fast: BPE vocabulary, DCT scale, token block length (0: fitted)
+  fast_scale: float = 10.0
+  fast_max_len: int = 0
 
   def __post_init__(self):
     if self.objective not in OBJECTIVES:
@@ -53,13 +69,15 @@ def model_attention(objective: str, requested: str) -> str:
   """The attention mode a model trained with `objective` must be built with.
 
   The model config owns the attention mode (training and serving both read
-  it); the AR objective alone needs the causal action block, so it switches
-  the default to `causal` and refuses a contradicting request.
+  it); the objectives decoded left to right (ar, fast) alone need the causal
+  action block, so they switch the default to `causal` and refuse a
+  contradicting request.
   """
-  if objective != "ar":
+  if decoder_for_objective(objective) != "ar":
     return requested
   if requested not in ("causal", "prefix_causal_actions_bidirectional"):
-    raise ValueError(f"objective='ar' trains a causal action block; model.attention={requested!r} contradicts it")
+    raise ValueError(f"objective={objective!r} trains a causal action block; model.attention={requested!r} "
+                     "contradicts it")
   return "causal"
 
 
@@ -170,7 +188,7 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
 def make_action_inputs(cfg: ObjectiveConfig, tokens: jax.Array, rng: jax.Array,
                        mask_id: int) -> Tuple[jax.Array, jax.Array]:
   """Network inputs and loss mask for clean `tokens: [B, L]` under the objective."""
-  if cfg.objective == "ar":
+  if decoder_for_objective(cfg.objective) == "ar":
     start = jnp.full(tokens.shape[:1] + (1,), mask_id, tokens.dtype)
     return jnp.concatenate([start, tokens[:, :-1]], axis=1), jnp.ones(tokens.shape, bool)
   schedule = "constant_one" if cfg.objective == "parallel" else cfg.schedule
@@ -196,30 +214,59 @@ def masked_cross_entropy(logits: jax.Array, targets: jax.Array, loss_mask: jax.A
 ApplyFn = Callable[..., jax.Array]
 
 
-def loss_fn(params, apply_fn: ApplyFn, batch: Dict[str, jax.Array], rng: jax.Array,
-            tokenizer: ActionTokenizer, cfg: ObjectiveConfig):
-  """Loss and metrics for one batch.
+def _step_weights(batch, cfg: ObjectiveConfig):
+  """`[B, H]` float weights of the chunk steps (0 past an episode's end), or None for all."""
+  if cfg.loss_on_padded_actions or "action_pad_mask" not in batch:
+    return None
+  return batch["action_pad_mask"].astype(jnp.float32)
 
-  `apply_fn(params, batch, action_inputs [B, L]) -> logits [B, L, K]`, with the
-  model's own attention mode (see `model_attention`).
-  `batch["actions"]`: [B, H, D] float (raw; tokenized here), optional
-  `batch["action_pad_mask"]` [B, H] bool (True = real step).
-  """
-  tokens = tokenizer.tokenize_chunk(batch["actions"])
+
+def token_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveConfig):
+  """Cross-entropy of the token heads (diffusion, parallel, ar, fast)."""
+  tokens, weights = tokenizer.targets(batch, _step_weights(batch, cfg))
   inputs, loss_mask = make_action_inputs(cfg, tokens, rng, tokenizer.mask_id)
   logits = apply_fn(params, batch, inputs)
-  weights = None
-  if not cfg.loss_on_padded_actions and "action_pad_mask" in batch:
-    d = tokenizer.action_dim
-    weights = jnp.repeat(batch["action_pad_mask"].astype(jnp.float32), d, axis=1)
   loss, acc = masked_cross_entropy(logits, tokens, loss_mask, weights)
   total = loss
-  if cfg.unmasked_loss_weight > 0 and cfg.objective != "ar":
+  if cfg.unmasked_loss_weight > 0 and decoder_for_objective(cfg.objective) == "diffusion":
     unmasked, _ = masked_cross_entropy(logits, tokens, ~loss_mask, weights)
     total = loss + cfg.unmasked_loss_weight * unmasked
   metrics = {"loss": loss, "masked_token_accuracy": acc,
              "mask_ratio": loss_mask.astype(jnp.float32).mean()}
   return total, metrics
+
+
+def flow_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveConfig):
+  """Flow-matching MSE of the continuous head (module docstring); weights over chunk steps."""
+  actions, weights = tokenizer.targets(batch, _step_weights(batch, cfg))   # [B, H, D], [B, H] | None
+  rng_t, rng_n = jax.random.split(rng)
+  b = actions.shape[0]
+  t = 0.001 + 0.999 * jax.random.beta(rng_t, *FLOW_T_BETA, (b,), jnp.float32)   # [B]
+  noise = jax.random.normal(rng_n, actions.shape, jnp.float32)
+  x_t = t[:, None, None] * noise + (1.0 - t[:, None, None]) * actions
+  velocity = apply_fn(params, batch, x_t, time=t)                               # [B, H, D]
+  err = jnp.mean(jnp.square(velocity - (noise - actions)), axis=-1)            # [B, H]
+  w = jnp.ones_like(err) if weights is None else weights
+  loss = (err * w).sum() / jnp.maximum(w.sum(), 1.0)
+  return loss, {"loss": loss, "flow_time": t.mean()}
+
+
+# objective -> loss; the heads' decoder and codec are policy_spec.HEADS.
+LOSSES = {"diffusion": token_loss, "parallel": token_loss, "ar": token_loss, "fast": token_loss, "flow": flow_loss}
+
+
+def loss_fn(params, apply_fn: ApplyFn, batch: Dict[str, jax.Array], rng: jax.Array,
+            tokenizer: ActionTokenizer, cfg: ObjectiveConfig):
+  """Loss and metrics for one batch.
+
+  `apply_fn(params, batch, action_inputs, time=None)` -> logits `[B, L, K]` (velocity
+  `[B, H, D]` for flow), with the model's own attention mode (see `model_attention`).
+  `batch["actions"]`: [B, H, D] float (raw; the codec makes the targets), optional
+  `batch["action_pad_mask"]` [B, H] bool (True = real step), and what the codec's
+  `host_targets` added (FAST: `action_tokens` [B, L]).
+  `tokenizer`: the head's action codec.
+  """
+  return LOSSES[cfg.objective](params, apply_fn, batch, rng, tokenizer, cfg)
 
 
 def train_step(state: TrainState, batch: Dict[str, jax.Array], rng: jax.Array, *,
@@ -251,7 +298,7 @@ def make_train_step(apply_fn: ApplyFn, tokenizer: ActionTokenizer, cfg: Objectiv
 def vla_apply_fn(model) -> ApplyFn:
   """Adapts a `models.vla.VLA` module to the `apply_fn` signature above (the
   attention mask is the one `model.config.attention` names)."""
-  def apply(params, batch, action_inputs):
+  def apply(params, batch, action_inputs, time=None):
     return model.apply({"params": params}, batch["images"], batch["view_valid"], batch["proprio"],
-                       batch["prompt_ids"], batch["prompt_valid"], action_inputs)
+                       batch["prompt_ids"], batch["prompt_valid"], action_inputs, time=time)
   return apply
