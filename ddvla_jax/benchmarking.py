@@ -360,7 +360,7 @@ def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: in
     err = warm[job][2]
     if err is None:
       try:
-        times, (_, tokens, _) = time_calls(fn, *args, repeats=repeats, warmup=warmup)
+        times, (_, _, tokens, _) = time_calls(fn, *args, repeats=repeats, warmup=warmup)
         tokens = np.asarray(tokens)
         if tokens.shape != (batch, cfg.action_len) or tokens.min() < 0 or tokens.max() >= cfg.num_bins:
           raise AssertionError(f"tokens of shape {tokens.shape} range [{tokens.min()}, {tokens.max()}]; "

@@ -274,7 +274,7 @@ def test_full_size_policy_variants_trace_at_openvla_7b_shapes():
     obs = bench.random_observation(cfg, 8)
     for variant in policy_latency.VARIANTS:
       fn, args = bench.device_call(bench.latency_policy(cfg, abstract, variant, 12), obs, jax.random.key(0))
-      _, tokens, _ = jax.eval_shape(fn, *args)
+      _, _, tokens, _ = jax.eval_shape(fn, *args)
       assert tokens.shape == (8, 56) and tokens.dtype == jnp.int32, variant
 
 
@@ -295,7 +295,7 @@ def test_full_size_decode_only_traces_with_each_weight_format(weights):
   for variant in perf.VARIANTS:
     fn, args = bench.device_call(bench.latency_policy(cfg, served, variant, 12, weights=weights), obs,
                                  jax.random.key(0))
-    _, tokens, _ = jax.eval_shape(fn, *args)
+    _, _, tokens, _ = jax.eval_shape(fn, *args)
     assert tokens.shape == (1, 56), (weights, variant)
 
 
