@@ -15,18 +15,12 @@ episode's first chunk), and the paper's LIBERO number beside each row where it h
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
-import time
 from typing import Dict, List, Sequence, Tuple
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if _ROOT not in sys.path:
-  sys.path.insert(0, _ROOT)
-
-from ddvla_jax.evaluation import results as results_lib  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _runs import Progress, call, load_valid, module_cmd  # noqa: E402
 from ddvla_jax.evaluation.table import seed_summary, format_mean_spread  # noqa: E402
 
 # group -> [(setting name, eval flags, the paper's number or None)]. The paper's figures are
@@ -65,35 +59,21 @@ def result_path(out: str, group: str, setting: str, seed: int) -> str:
   return os.path.join(out, group, setting, f"seed{seed}.json")
 
 
-def load_valid(path: str):
-  """The results dict at `path`, or None when it is missing or breaks the schema (then it is rerun)."""
-  try:
-    with open(path) as f:
-      r = json.load(f)
-    results_lib.validate(r)
-    return r
-  except (OSError, ValueError):
-    return None
-
-
 def run_all(args) -> int:
   todo = [(g, s, fl, seed) for g, s, fl, _ in plan(args.groups, args.perturbations) for seed in args.seeds]
   pending = [t for t in todo if load_valid(result_path(args.out, t[0], t[1], t[3])) is None]
   print(f"{len(todo)} runs, {len(todo) - len(pending)} already done, {len(pending)} to go", flush=True)
-  env = dict(os.environ)
-  env.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/ddvla_jax/jax_cache"))
   failed = 0
-  t0 = time.time()
-  for i, (group, setting, fl, seed) in enumerate(pending):
+  progress = Progress(len(pending))
+  for group, setting, fl, seed in pending:
     path = result_path(args.out, group, setting, seed)
-    cmd = [sys.executable, "-m", "ddvla_jax.eval", f"--workdir={args.workdir}", f"--suite={args.suite}",
-           f"--seed={seed}", f"--out={path}", f"--episodes_per_task={args.episodes_per_task}",
-           *fl, *args.eval_args]
+    cmd = module_cmd("ddvla_jax.eval", f"--workdir={args.workdir}", f"--suite={args.suite}", f"--seed={seed}",
+                     f"--out={path}", f"--episodes_per_task={args.episodes_per_task}", *fl, *args.eval_args)
     if args.step is not None:
       cmd.append(f"--step={args.step}")
-    eta = "" if i == 0 else f", ~{(time.time() - t0) / i * (len(pending) - i) / 60:.0f} min left"
-    print(f"[{i + 1}/{len(pending)}{eta}] {group}/{setting} seed {seed}", flush=True)
-    rc = subprocess.call(cmd, env=env, cwd=_ROOT)
+    progress.start(f"{group}/{setting} seed {seed}")
+    rc = call(cmd)
+    progress.finish()
     if rc != 0 or load_valid(path) is None:
       failed += 1
       print(f"  failed (exit {rc}); rerun the script to retry it", flush=True)

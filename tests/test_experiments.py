@@ -1,7 +1,6 @@
-"""experiments/decode_ablations.py: the plan, resuming from valid files, the table built from files."""
+"""experiments/: decode_ablations.py and action_heads.py (plans, resuming from valid files, tables built from files)."""
 import json
 import os
-import subprocess
 
 import pytest
 
@@ -50,13 +49,13 @@ def test_run_all_resumes_and_retries_broken_files(tmp_path, monkeypatch):
   open(broken, "w").write("{not json")
   calls = []
 
-  def fake_call(cmd, env, cwd):  # stands in for `python -m ddvla_jax.eval`: writes the --out file
+  def fake_call(cmd):  # stands in for running `python -m ddvla_jax.eval`: writes the --out file
     calls.append(cmd)
     path = next(a.split("=", 1)[1] for a in cmd if a.startswith("--out="))
     json.dump(_result(0.6), open(path, "w"))
     return 0
 
-  monkeypatch.setattr(subprocess, "call", fake_call)
+  monkeypatch.setattr(abl, "call", fake_call)
   assert abl.main(["--workdir=wd", f"--out={out}", "--groups=candidates", "--seeds=0,1"]) == 0
   ran = sorted(next(a for a in c if a.startswith("--out=")) for c in calls)
   assert len(calls) == 3 and not any(done in r for r in ran)  # the valid file is kept, the broken one rerun
@@ -82,3 +81,37 @@ def test_table_marks_settings_not_run(tmp_path):
   abl.main(["--table", f"--out={out}", "--groups=temperature"])
   table = open(os.path.join(out, "ablations.md")).read()
   assert "| argmax | not run | | 0 | | | | | 96.2 |" in table
+
+
+heads = load_module("experiments/action_heads.py")
+
+
+def test_action_heads_resume_and_table(tmp_path, monkeypatch):
+  out = str(tmp_path / "h")
+  done = heads.result_path(out, "flow", 0, "spatial")
+  os.makedirs(os.path.dirname(done))
+  json.dump(_result(0.8, suite="spatial"), open(done, "w"))
+  calls = []
+
+  def fake_call(cmd):  # train: nothing to write; eval: the --out results file
+    calls.append(cmd)
+    if "ddvla_jax.eval" in cmd:
+      path = next(a.split("=", 1)[1] for a in cmd if a.startswith("--out="))
+      suite = next(a.split("=", 1)[1] for a in cmd if a.startswith("--suite="))
+      os.makedirs(os.path.dirname(path), exist_ok=True)
+      json.dump(_result(0.4 if suite == "spatial" else 0.6, suite=suite), open(path, "w"))
+    return 0
+
+  monkeypatch.setattr(heads, "call", fake_call)
+  assert heads.main([f"--out={out}", "--heads=flow,ar", "--seeds=0", "--suite=spatial,goal", "--preset=tiny",
+                     "--", "--config.train.steps=5"]) == 0
+  evals = [c for c in calls if "ddvla_jax.eval" in c]
+  trains = [c for c in calls if "ddvla_jax.train" in c]
+  assert len(trains) == 2 and len(evals) == 3  # flow/spatial was done: not evaluated again
+  assert any("--config=configs/mjx.py:tiny,ar" in c for c in trains)
+  assert all("--config.train.steps=5" in c and "--config.seed=0" in c for c in trains)
+  table = open(os.path.join(out, "heads.md")).read()
+  assert "| flow | 80.0 ± 0.0 (n=1, 10 ep) | 60.0 ± 0.0 (n=1, 10 ep) | 70.0 ± 0.0 (n=1) |" in table
+  assert "| ar | 40.0 ± 0.0 (n=1, 10 ep) | 60.0 ± 0.0 (n=1, 10 ep) | 50.0 ± 0.0 (n=1) | 50.0-50.0 | 81.2 |" in table
+  with pytest.raises(SystemExit):
+    heads.main([f"--out={out}", "--heads=nope"])
