@@ -54,3 +54,13 @@ class Progress:
 
   def finish(self) -> None:
     self.done += 1
+
+
+def write_markdown(out: str, name: str, lines: Sequence[str]) -> str:
+  """Writes OUT/NAME from `lines` and says so; returns the path."""
+  path = os.path.join(out, name)
+  os.makedirs(out, exist_ok=True)
+  with open(path, "w") as f:
+    f.write("\n".join(lines) + "\n")
+  print(f"wrote {path}")
+  return path

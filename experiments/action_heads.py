@@ -19,7 +19,7 @@ import sys
 from typing import Dict, List, Sequence
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _runs import Progress, call, load_valid, module_cmd  # noqa: E402
+from _runs import Progress, call, load_valid, module_cmd, write_markdown  # noqa: E402
 from ddvla_jax.evaluation.table import format_mean_spread, seed_summary  # noqa: E402
 
 HEADS = ("diffusion", "parallel", "ar", "fast", "flow")
@@ -108,12 +108,7 @@ def write_table(out: str, heads: Sequence[str], suites: Sequence[str]) -> str:
     mean = f"{format_mean_spread(m)} (n={m['n']})" if m else "not run"
     spread = f"{100 * m['min']:.1f}-{100 * m['max']:.1f}" if m else ""
     lines.append(f"| {head} | " + " | ".join(cells) + f" | {mean} | {spread} | {PAPER.get(head, '')} |")
-  path = os.path.join(out, "heads.md")
-  os.makedirs(out, exist_ok=True)
-  with open(path, "w") as f:
-    f.write("\n".join(lines) + "\n")
-  print(f"wrote {path}")
-  return path
+  return write_markdown(out, "heads.md", lines)
 
 
 def main(argv=None) -> int:

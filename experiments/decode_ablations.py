@@ -20,7 +20,7 @@ import sys
 from typing import Dict, List, Sequence, Tuple
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _runs import Progress, call, load_valid, module_cmd  # noqa: E402
+from _runs import Progress, call, load_valid, module_cmd, write_markdown  # noqa: E402
 from ddvla_jax.evaluation.table import seed_summary, format_mean_spread  # noqa: E402
 
 # group -> [(setting name, eval flags, the paper's number or None)]. The paper's figures are
@@ -112,12 +112,7 @@ def write_table(out: str, groups: Sequence[str], perturbations: Sequence[str]) -
       remasked = f"{s['remasked_per_chunk']:.2f}" if "remasked_per_chunk" in s else ""
       lines.append(f"| {setting} | {format_mean_spread(s)} | {100 * s['min']:.1f}-{100 * s['max']:.1f} | {s['n']} | "
                    f"{s['episodes']} | {remasked} | {s['suite']} | {s['device']} | {paper_s} |")
-  path = os.path.join(out, "ablations.md")
-  os.makedirs(out, exist_ok=True)
-  with open(path, "w") as f:
-    f.write("\n".join(lines) + "\n")
-  print(f"wrote {path}")
-  return path
+  return write_markdown(out, "ablations.md", lines)
 
 
 def main(argv=None) -> int:
