@@ -193,8 +193,10 @@ def tiny(kind: str = "siglip", **overrides) -> ViTConfig:
 
 
 def mini(kind: str = "siglip", **overrides) -> ViTConfig:
-  """The laptop recipe's tower: 64x64 images, patch 8 (64 patches), d 96 x 4 layers (~0.35M)."""
-  return tiny(kind, **{**dict(image_size=64, hidden_size=96, intermediate_size=256, num_layers=4,
+  """The laptop recipe's tower: 64x64 images, patch 16 (16 patches per view), d 96 x 4 layers (~0.35M).
+  Patch 16 rather than 8: the image tokens set the CPU step cost (2.3x the samples/s of patch 8,
+  docs/laptop.md) at the same loss per step."""
+  return tiny(kind, **{**dict(image_size=64, patch_size=16, hidden_size=96, intermediate_size=256, num_layers=4,
                               num_heads=3), **overrides})
 
 
