@@ -395,7 +395,8 @@ def policy():
 def _stub_infer(params, images, proprio, prompt_ids, prompt_valid, rng):
   b = images.shape[0]
   assert prompt_ids.shape[0] == prompt_valid.shape[0] == b
-  return np.zeros((b, 2, 7), np.float32), np.zeros((b, 14), np.int32), None
+  # Policy._infer's (actions, decoded, decoder output, trace)
+  return np.zeros((b, 2, 7), np.float32), np.ones((b,), bool), np.zeros((b, 14), np.int32), None
 
 
 def _obs(instructions, size=32):
