@@ -20,7 +20,7 @@ from typing import Dict, List, Sequence
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _runs import Progress, call, load_valid, module_cmd, write_markdown  # noqa: E402
-from ddvla_jax.evaluation.table import format_mean_spread, seed_summary  # noqa: E402
+from ddvla_jax.evaluation.table import format_mean_spread, seed_summary, spread  # noqa: E402
 
 HEADS = ("diffusion", "parallel", "ar", "fast", "flow")
 # The paper's Table ("no robot pretraining", LIBERO average, %): single runs, context only.
@@ -80,13 +80,8 @@ def head_rows(out: str, heads: Sequence[str], suites: Sequence[str]) -> Dict[str
       found = [r[s] for r in by_seed.values() if r[s] is not None]
       per[s] = seed_summary(found) if found else None
     complete = [r for r in by_seed.values() if all(r[s] is not None for s in suites)]
-    if complete:
-      means = [sum(r[s]["success_rate"] for s in suites) / len(suites) for r in complete]
-      m = sum(means) / len(means)
-      per["mean"] = {"mean": m, "std": (sum((x - m) ** 2 for x in means) / len(means)) ** 0.5,
-                     "min": min(means), "max": max(means), "n": len(means)}
-    else:
-      per["mean"] = None
+    per["mean"] = spread([sum(r[s]["success_rate"] for s in suites) / len(suites) for r in complete]) \
+        if complete else None
     rows[head] = per
   return rows
 

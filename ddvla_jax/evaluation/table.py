@@ -37,11 +37,15 @@ def seed_summary(results) -> Dict[str, Any]:
   suites = {r["suite"] for r in results}
   if len(episodes) > 1 or len(suites) > 1:
     raise ValueError(f"seed_summary: runs differ in suite {sorted(suites)} or episodes {sorted(episodes)}")
-  rates = [float(r["success_rate"]) for r in results]
+  return {**spread([float(r["success_rate"]) for r in results]), "episodes": episodes.pop(),
+          "suite": suites.pop(), "device": results[0].get("device", "")}
+
+
+def spread(rates) -> Dict[str, Any]:
+  """{"mean", "std" (population), "min", "max", "n"} of a non-empty list of rates."""
   mean = sum(rates) / len(rates)
-  std = (sum((x - mean) ** 2 for x in rates) / len(rates)) ** 0.5
-  return {"mean": mean, "std": std, "min": min(rates), "max": max(rates), "n": len(rates),
-          "episodes": episodes.pop(), "suite": suites.pop(), "device": results[0].get("device", "")}
+  return {"mean": mean, "std": (sum((x - mean) ** 2 for x in rates) / len(rates)) ** 0.5,
+          "min": min(rates), "max": max(rates), "n": len(rates)}
 
 
 def format_mean_spread(summary: Dict[str, Any]) -> str:
