@@ -96,8 +96,8 @@ def resolve_data(cfg):
   """Dataset directory (or, with data.in_memory, a list of episodes) for the config.
 
   MJX demos are generated once and cached on disk as an RLDS dataset; with
-  `data.in_memory=True` they are generated in host memory instead (GPU runs
-  on machines without tensorflow-datasets, or one-off experiments).
+  `data.in_memory=True` they are held in host memory instead and cached as raw
+  `.npz` arrays beside it (GPU runs on machines without tensorflow-datasets).
   """
   if cfg.data.source == "rlds":
     if not cfg.data.rlds_dir:
@@ -115,9 +115,12 @@ def resolve_data(cfg):
   demo_seed = _demo_seed(cfg)
   gen = lambda: generate.generate_episodes(cfg.data.suite, cfg.data.episodes_per_task, demo_seed,
                                            cfg.data.render_size, progress=jax.process_index() == 0)
-  if cfg.data.get("in_memory", False):
-    return gen()
   out = _mjx_demo_dir(cfg, demo_seed)
+  if cfg.data.get("in_memory", False):
+    # Raw arrays on disk (no TFDS needed), so a resume reads the demos its first start made.
+    if jax.process_count() > 1:
+      return gen()  # each host makes its own; multi-host resumes are not served by this cache
+    return generate.cached_episodes(out + "_npz", gen)
   done = os.path.join(out, "COMPLETE")
   if jax.process_index() == 0 and not os.path.exists(done):
     from ddvla_jax.data import rlds
@@ -371,9 +374,13 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
         "text_tokenizer": _tokenizer_diff(fresh_tok, cfg.model.prompt_template, iterator.instructions),
         "model_config.json": model_config.to_dict()})
     if diffs:
+      hint = ""
+      if cfg.data.source == "mjx" and any(d.startswith("the dataset") for d in diffs):
+        hint = (f" (MJX demos made again on a GPU differ from the first set: keep "
+                f"{_mjx_demo_dir(cfg, _demo_seed(cfg))}[_npz] between the runs)")
       raise checkpoints.CheckpointError(
           f"workdir {workdir!r} belongs to another run: {'; '.join(diffs)} differ from this run's; nothing was "
-          "changed. Resume it with its original data and config, or start a new run with another --workdir")
+          "changed. Resume it with its original data and config, or start a new run with another --workdir" + hint)
     if jax.process_index() == 0:
       changed = checkpoints._leaf_diff(checkpoints.read_meta(workdir, "config.json"),
                                        checkpoints._json_roundtrip(_config_dict(cfg)))

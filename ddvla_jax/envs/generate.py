@@ -117,6 +117,39 @@ def generate_episodes(suite: str, episodes_per_task: int, rng_seed: int = 1, ima
   return list(_iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress))
 
 
+def cached_episodes(cache_dir: str, make) -> list:
+  """`make()`'s episodes (as `generate_episodes` returns them), made once and kept in `cache_dir`
+  as one uncompressed `.npz` per episode (about 100 KB per step at 128 px, two views).
+
+  Why keep in-memory demos at all: MJX on a GPU is not bitwise reproducible (its float
+  reductions are unordered), so demos made again from the same seeds drift, and a resumed run
+  would train on other data than its first start (train.py refuses that resume). The cache is
+  trusted only with its COMPLETE marker, written last; a cut write is made again.
+  """
+  done = os.path.join(cache_dir, "COMPLETE")
+  if os.path.exists(done):
+    names = sorted(f for f in os.listdir(cache_dir) if f.endswith(".npz"))
+    out = []
+    for name in names:
+      with np.load(os.path.join(cache_dir, name), allow_pickle=False) as z:
+        ep = {k: z[k] for k in z.files}
+      ep["language_instruction"] = str(ep["language_instruction"])
+      out.append(ep)
+    return out
+  episodes = make()
+  os.makedirs(cache_dir, exist_ok=True)
+  for name in os.listdir(cache_dir):  # leftovers of a cut write
+    if name.endswith(".npz"):
+      os.remove(os.path.join(cache_dir, name))
+  for i, ep in enumerate(episodes):
+    tmp = os.path.join(cache_dir, f"episode_{i:06d}.tmp.npz")
+    np.savez(tmp, **{k: np.asarray(v) for k, v in ep.items()})
+    os.replace(tmp, os.path.join(cache_dir, f"episode_{i:06d}.npz"))
+  with open(done, "w") as f:
+    f.write(f"{len(episodes)}\n")
+  return episodes
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--suite", required=True, help="spatial | object | goal | long, a comma list, or all")
