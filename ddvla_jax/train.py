@@ -331,6 +331,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   """
   _check_config(cfg)
   _check_optimizer(cfg)
+  clock = [("start", time.perf_counter())]  # start-up phases, reported once the first step is compiled
   workdir = os.path.abspath(workdir)
   _prepare_workdir(workdir)
   _warn_if_too_big_for_cpu(cfg)
@@ -345,6 +346,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
 
   # Data and everything derived from it (stats, tokenizers, prompt table).
   data_path = resolve_data(cfg)
+  clock.append(("data", time.perf_counter()))
   from ddvla_jax.data import pipeline
   base_cfg = vla_lib.preset(cfg.model.preset)
   iterator = pipeline.make_iterator(
@@ -401,6 +403,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
         text_tokenizer=text_tok)
 
   # Params, optimizer and their shardings.
+  clock.append(("stats, tokenizers, meta", time.perf_counter()))
   model = vla_lib.VLA(model_config)
   rng = jax.random.key(cfg.seed)
   init_params = None
@@ -433,6 +436,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
     state = state.replace(step=jnp.asarray(extra["step"], jnp.int32), params=params, opt_state=opt_state)
     logging.info("resumed from step %d", s)
   step0 = int(state.step)
+  clock.append(("train state" + (" + restore" if start is not None else ""), time.perf_counter()))
   if jax.process_index() == 0:
     _trim_metrics(workdir, step0)
 
@@ -468,6 +472,9 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
       if augment_fn is not None:
         batch["images"] = augment_fn(jax.random.fold_in(step_rng, 1), batch["images"])
       state, metrics = step_fn(state, batch, step_rng)
+      if step == step0 and jax.process_index() == 0:  # the call returns once compiled (it runs async)
+        clock.append(("first step (compile)", time.perf_counter()))
+        bar.write(_startup_line(clock), file=sys.stderr)
       all_finite = all_finite & jnp.isfinite(metrics["loss"]) & jnp.isfinite(metrics["grad_norm"])
       done = step + 1
       should_log = done % cfg.train.log_every == 0 or done == total
@@ -507,6 +514,12 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
     if writer is not None:
       writer.close()
   return last
+
+
+def _startup_line(clock) -> str:
+  """'start-up 251 s: data 110.2 s, ... , first step (compile) 76.0 s' from (name, time) marks."""
+  parts = [f"{name} {t - t_prev:.1f} s" for (_, t_prev), (name, t) in zip(clock, clock[1:])]
+  return f"start-up {clock[-1][1] - clock[0][1]:.0f} s: " + ", ".join(parts)
 
 
 def _restore(ckpt, step: Optional[int], fallback: bool, abstract_params, abstract_opt):

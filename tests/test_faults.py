@@ -7,6 +7,7 @@ the tokenizer write, NaN params from one update) or by editing files of a finish
 """
 import json
 import os
+import re
 import random
 import shutil
 import signal
@@ -239,7 +240,10 @@ def test_metrics_survive_a_kill_and_a_resume_logs_each_step_once(base, tmp_path,
   assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
   assert _steps(wd) == [4]
   assert [m["step"] for m in _metrics(wd)] == [2, 4, 6]  # kept through the kill
-  run_module(TRAIN, *args, env=cache_env)
+  p = run_module(TRAIN, *args, env=cache_env)
+  # The resumed start says where its start-up time went (restore included) before it trains on.
+  assert re.search(r"start-up \d+ s: data [\d.]+ s, stats, tokenizers, meta [\d.]+ s, train state \+ restore "
+                   r"[\d.]+ s, first step \(compile\) [\d.]+ s", p.stderr), p.stderr[-2000:]
   m = _metrics(wd)
   assert [x["step"] for x in m] == [2, 4, 6, 8]
   ref = {x["step"]: x for x in _metrics(base["wd"])}
