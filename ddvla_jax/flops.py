@@ -80,5 +80,10 @@ def vla_vision_flops(cfg, batch: int) -> float:
 
 
 def vla_head_flops(cfg, tokens: int) -> float:
-  """Forward FLOPs of the K-way action head on `tokens` hidden states."""
-  return 2.0 * cfg.llm.hidden_size * cfg.num_bins * tokens
+  """Forward FLOPs of the action head on `tokens` action slots: the K-way logits (d -> K) of the
+  token heads, or the flow head's two projections (D -> d in, d -> D out; its time MLP runs once
+  per sample, not per slot, and is left out)."""
+  d = cfg.llm.hidden_size
+  if getattr(cfg, "action_head", "tokens") == "flow":
+    return 2.0 * (cfg.action_dim * d + d * cfg.action_dim) * tokens
+  return 2.0 * d * cfg.num_bins * tokens

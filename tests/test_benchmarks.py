@@ -201,6 +201,31 @@ def test_llama_flops_match_xla_count():
   assert 1.0 <= xla / analytic < 1.15, (xla, analytic)
 
 
+@pytest.mark.parametrize("head", ["tokens", "flow"])
+def test_action_head_flops_match_xla_count(head):
+  """The head's analytic FLOPs (K-way logits, or the flow head's in/out projections, which once
+  were counted as K-way logits) against XLA's count of the head's own ops on one batch."""
+  import flax.linen as nn
+  cfg = vla_lib.preset("tiny", action_head=head)
+  params = jax.eval_shape(lambda: nn.unbox(vla_lib.init_params(cfg, jax.random.key(0))))
+  b, n = 4, cfg.action_len
+  hidden = jnp.zeros((b, n, cfg.llm.hidden_size), jnp.float32)
+  model = vla_lib.VLA(cfg)
+  if head == "flow":
+    x = jnp.zeros((b, cfg.horizon, cfg.action_dim), jnp.float32)
+    fn = lambda p, h: (model.apply({"params": p}, h, method=vla_lib.VLA._head),
+                       model.apply({"params": p}, x, jnp.zeros((b,)), method=vla_lib.VLA.embed_actions))
+  else:
+    fn = lambda p, h: model.apply({"params": p}, h, method=vla_lib.VLA._head)
+  xla = flops.compiled_flops(jax.jit(fn).lower(params, hidden).compile())
+  if xla is None:
+    pytest.skip("backend has no cost analysis")
+  analytic = flops.vla_head_flops(cfg, b * n)
+  # The flow head's once-per-sample time MLP (4 d^2 per sample) is outside the per-slot count.
+  extra = 4.0 * cfg.llm.hidden_size ** 2 * b if head == "flow" else 0.0
+  assert 1.0 <= xla / (analytic + extra) < 1.3, (xla, analytic, extra)
+
+
 @pytest.mark.parametrize("host", [True, False])
 def test_random_params(host):
   abstract = {"dense": {"kernel": jax.ShapeDtypeStruct((64, 32), jnp.bfloat16),
