@@ -320,3 +320,25 @@ def test_wrong_config_errors():
     openvla_w.checkpoint_shapes(_config(order=("siglip", "siglip")))
   with pytest.raises(ValueError, match="text_vocab_size"):
     openvla_w.openvla_to_params({}, CFG, text_vocab_size=LLM.vocab_size + 1)
+
+
+def test_flow_head_takes_the_backbone_and_keeps_its_own_projections(ckpt, imported):
+  """`:PRESET,flow` with init_from: the LLM, towers and projector come from the checkpoint as for
+  the token head; the flow projections (no LM counterpart) are kept from the given init. The
+  importer once always derived the token head's action_embed / action_head and refused the tree."""
+  import flax.linen as nn
+  cfg = CFG.replace(action_head="flow")
+  init = nn.unbox(vla_lib.init_params(cfg, jax.random.key(5)))
+  params, report = openvla_w.load_openvla(ckpt[0], cfg, init)
+  flat, flat_init, flat_tok = common.flatten(params), common.flatten(init), common.flatten(imported[0])
+  assert not any(k.startswith(("action_embed", "action_head")) for k in flat)
+  for k in ("action_in/kernel", "action_out/kernel", "time_in/kernel", "time_out/bias"):
+    np.testing.assert_array_equal(flat[k], np.asarray(flat_init[k]))
+    assert "kept" in report.initialized[k]
+  for k in flat_tok:
+    if k.startswith(("llm/", "tower_", "projector/")):
+      np.testing.assert_array_equal(flat[k], flat_tok[k], err_msg=k)
+  x = _inputs(CFG)[:5]
+  noisy = np.zeros((2, cfg.horizon, cfg.action_dim), np.float32)
+  out = vla_lib.VLA(cfg).apply({"params": params}, *x, noisy, time=np.full((2,), 0.5, np.float32))
+  assert out.shape == (2, cfg.horizon, cfg.action_dim) and np.all(np.isfinite(np.asarray(out)))

@@ -284,19 +284,23 @@ def openvla_to_params(state: Mapping[str, np.ndarray], config, init=0, *,
   if kinds != OPENVLA_TOWER_ORDER:
     report.derived["projector/fc1/kernel"] = f"rows permuted from OpenVLA's {OPENVLA_TOWER_ORDER} to {kinds}"
 
-  # Action embedding / head from the action-bin token rows.
-  embed = np.asarray(state[LLM_PREFIX + "model.embed_tokens.weight"])
-  head_src = "model.embed_tokens.weight" if c.llm.tie_embeddings else "lm_head.weight"
-  lm_head = np.asarray(state[LLM_PREFIX + head_src])
-  action_embed = np.concatenate([embed[ids], np.zeros((1, embed.shape[1]), embed.dtype)], axis=0)
-  flat["action_head/kernel"] = lm_head[ids].T
-  report.derived["action_embed[0:K]"] = f"{LLM_PREFIX}model.embed_tokens.weight rows V_text-1-b"
-  report.derived["action_head/kernel"] = f"{LLM_PREFIX}{head_src} rows V_text-1-b, transposed"
+  # Action embedding / head from the action-bin token rows (token heads). The flow head's
+  # projections (action_in, time MLP, action_out) have no counterpart in a language model:
+  # they come from `init` with the other params OpenVLA lacks.
+  tokens = c.action_head != "flow"
+  if tokens:
+    embed = np.asarray(state[LLM_PREFIX + "model.embed_tokens.weight"])
+    head_src = "model.embed_tokens.weight" if c.llm.tie_embeddings else "lm_head.weight"
+    lm_head = np.asarray(state[LLM_PREFIX + head_src])
+    action_embed = np.concatenate([embed[ids], np.zeros((1, embed.shape[1]), embed.dtype)], axis=0)
+    flat["action_head/kernel"] = lm_head[ids].T
+    report.derived["action_embed[0:K]"] = f"{LLM_PREFIX}model.embed_tokens.weight rows V_text-1-b"
+    report.derived["action_head/kernel"] = f"{LLM_PREFIX}{head_src} rows V_text-1-b, transposed"
 
   template = _param_template(c)
   flat_t = common.flatten(template)
   missing = sorted(k for k in flat_t if k not in flat and k != "action_embed")
-  wanted = missing + (["action_embed"] if mask_init == "random" else [])
+  wanted = missing + (["action_embed"] if tokens and mask_init == "random" else [])
   if isinstance(init, Mapping):
     given = common.flatten(init)
     absent = [k for k in wanted if k not in given]
@@ -311,13 +315,14 @@ def openvla_to_params(state: Mapping[str, np.ndarray], config, init=0, *,
   for k in missing:
     flat[k] = base[k]
     report.initialized[k] = f"{how} (VLA.init zero-inits FiLM: identity at start)" if k.startswith("film_proj/") else how
-  if mask_init == "mean":
-    action_embed[k_bins] = embed[:v_text].astype(np.float64).mean(0).astype(embed.dtype)
-    report.initialized[f"action_embed[{k_bins}]"] = f"[MASK]: mean of embed_tokens rows [0, {v_text})"
-  else:
-    action_embed[k_bins] = base["action_embed"][k_bins]
-    report.initialized[f"action_embed[{k_bins}]"] = f"[MASK]: {how}"
-  flat["action_embed"] = action_embed
+  if tokens:
+    if mask_init == "mean":
+      action_embed[k_bins] = embed[:v_text].astype(np.float64).mean(0).astype(embed.dtype)
+      report.initialized[f"action_embed[{k_bins}]"] = f"[MASK]: mean of embed_tokens rows [0, {v_text})"
+    else:
+      action_embed[k_bins] = base["action_embed"][k_bins]
+      report.initialized[f"action_embed[{k_bins}]"] = f"[MASK]: {how}"
+    flat["action_embed"] = action_embed
 
   params = common.assign(template, common.unflatten(flat), what=f"VLA params from {source}")
   return params, report
