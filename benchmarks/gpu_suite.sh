@@ -4,6 +4,7 @@
 #
 #   bash benchmarks/gpu_suite.sh env         # env_throughput: rendered + physics-only, B in {64,512,1024,4096}
 #   bash benchmarks/gpu_suite.sh train_eval  # small trained on MJX spatial demos + full-suite eval (mjx_train_eval.sh)
+#        (EVAL=0 / TRAIN=0: train only / evaluate only, two calls on one held machine: docs/gpu_recipe.md)
 #   bash benchmarks/gpu_suite.sh latency     # decode, decode_batch, decode_extra and policy in one go (~16 min: over one call's limit)
 #   bash benchmarks/gpu_suite.sh decode      # 7B decode-only latency per chunk (Policy._infer, no towers), B=1 (<4 min)
 #   bash benchmarks/gpu_suite.sh decode_batch  # the same at B=8 and B=32 (<4 min)

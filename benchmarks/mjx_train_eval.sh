@@ -11,8 +11,8 @@
 #
 # STEPS / EPISODES / BATCH (optional): train.steps (= optim.total_steps), demos per task, global batch.
 # TRAIN_TIMEOUT / EVAL_TIMEOUT (seconds, 0 = none): a cut training run keeps its
-# checkpoints and the latest complete one is evaluated. EVAL=0: train only (the first of two
-# GPU calls on one held machine; the second resumes the workdir and evaluates, docs/gpu_recipe.md).
+# checkpoints and the latest complete one is evaluated. EVAL=0: train only; TRAIN=0: evaluate the
+# workdir's latest checkpoint only (the two GPU calls on one held machine of docs/gpu_recipe.md).
 set -euo pipefail
 OUT=${OUT:-/tmp/mjx_out}; SUITE=${SUITE:-spatial}; CONFIG=${CONFIG:-small}
 WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}
@@ -26,9 +26,11 @@ cmd="python3 -m ddvla_jax.train ${args[*]} ${TRAIN_ARGS:-}"
 echo "$cmd" > "$OUT/command.txt"
 echo "python3 -m ddvla_jax.eval --workdir=$WD --suite=$SUITE --out=$OUT/eval_$SUITE ${EVAL_ARGS:-}" >> "$OUT/command.txt"
 t0=$(date +%s)
-# shellcheck disable=SC2086
-timeout "$TRAIN_TIMEOUT" python3 -m ddvla_jax.train "${args[@]}" ${TRAIN_ARGS:-} \
-  || echo "train exited with $? (124: cut at TRAIN_TIMEOUT=${TRAIN_TIMEOUT}s); evaluating the latest checkpoint"
+if [ "${TRAIN:-1}" != 0 ]; then
+  # shellcheck disable=SC2086
+  timeout "$TRAIN_TIMEOUT" python3 -m ddvla_jax.train "${args[@]}" ${TRAIN_ARGS:-} \
+    || echo "train exited with $? (124: cut at TRAIN_TIMEOUT=${TRAIN_TIMEOUT}s); evaluating the latest checkpoint"
+fi
 t1=$(date +%s)
 if [ "${EVAL:-1}" != 0 ]; then
   # shellcheck disable=SC2086
