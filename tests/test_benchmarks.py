@@ -371,7 +371,8 @@ def _gpu_suite(part, tmp_path):
   log = tmp_path / "calls.txt"
   (shim / "python3").write_text(f'#!/bin/sh\necho "$*" >> {log}\n')
   (shim / "python3").chmod(0o755)
-  env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"))
+  env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"),
+             JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jaxcache"))
   # cwd = tmp_path: there is no .whl/ there, so the script installs nothing.
   r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_suite.sh"), part], cwd=tmp_path, env=env,
                      capture_output=True, text=True, timeout=60)
@@ -398,6 +399,28 @@ def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
   r, calls = _gpu_suite("env", tmp_path)
   assert [c.split()[0] for c in calls] == ["benchmarks/env_throughput.py"] * 3
   assert "--env-render on" in calls[0] and "--env-render off" in calls[1] and "--mode render" in calls[2]
+
+
+def test_gpu_suite_bundles_its_files_and_carries_the_compile_cache(tmp_path):
+  """The device returns at most 8 files of $OUT: the parts' files come back packed in one
+  results.tgz, and the compile cache in jaxcache.tgz, which a later job's carried
+  jaxcache_carry/jaxcache.tgz seeds (so a fresh machine skips the compiles)."""
+  import subprocess
+  import tarfile
+  seed = tmp_path / "seed"
+  seed.mkdir()
+  (seed / "entry-abc").write_text("compiled")
+  (tmp_path / "jaxcache_carry").mkdir()
+  subprocess.run(["tar", "czf", str(tmp_path / "jaxcache_carry" / "jaxcache.tgz"), "-C", str(seed), "."], check=True)
+  r, calls = _gpu_suite("train", tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert "compile cache seeded: 1 entries" in r.stdout
+  out = tmp_path / "out"
+  assert sorted(p.name for p in out.iterdir()) == ["cache_size.txt", "jaxcache.tgz", "results.tgz"]
+  with tarfile.open(out / "results.tgz") as t:
+    assert "./train.log" in t.getnames()
+  with tarfile.open(out / "jaxcache.tgz") as t:
+    assert "./entry-abc" in t.getnames()
 
 
 def test_scripts_use_the_installed_library_not_sys_path():
