@@ -144,11 +144,30 @@ def optimizer_shardings(tx: optax.GradientTransformation, params, param_sharding
                                transform_non_params=lambda _: replicated, is_leaf=masked)
 
 
+# XLA options for programs that run once (the random init): its compile is one random-number
+# program per parameter leaf, and the backend's optimization passes over them cost far more
+# than the run they would speed up (tiny on CPU: 24 s -> 5 s to compile, 0.03 s to run).
+# Values can differ from a fully optimized compile in the last bit (fused multiply-adds).
+RUN_ONCE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def compile_run_once(jitted, *args):
+  """`jitted.lower(*args).compile()` with `RUN_ONCE_COMPILER_OPTIONS`, or the default compile on a
+  backend that does not take them."""
+  lowered = jitted.lower(*args)
+  try:
+    return lowered.compile(compiler_options=RUN_ONCE_COMPILER_OPTIONS)
+  except jax.errors.JaxRuntimeError:  # "No such compile option" on a backend without them
+    return lowered.compile()
+
+
 def init_sharded_params(model_config, rng: jax.Array, param_shardings):
-  """The flax init of a VLA jitted straight into `param_shardings` (no host or one-device copy)."""
+  """The flax init of a VLA jitted straight into `param_shardings` (no host or one-device copy),
+  compiled as a run-once program (`compile_run_once`)."""
   import flax.linen as nn
   from ddvla_jax.models import vla as vla_lib
-  return jax.jit(lambda r: nn.unbox(vla_lib.init_params(model_config, r)), out_shardings=param_shardings)(rng)
+  init = jax.jit(lambda r: nn.unbox(vla_lib.init_params(model_config, r)), out_shardings=param_shardings)
+  return compile_run_once(init, rng)(rng)
 
 
 def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Array, *,
@@ -180,7 +199,7 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
   tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
   rep = sharding.replicated(mesh)
   opt_sh = optimizer_shardings(tx, params, param_sh, rep)
-  opt_state = jax.jit(tx.init, out_shardings=opt_sh)(params)
+  opt_state = compile_run_once(jax.jit(tx.init, out_shardings=opt_sh), params)(params)
   state = TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state, tx=tx)
   return state, TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx)
 
