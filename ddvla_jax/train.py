@@ -308,9 +308,14 @@ def _trim_metrics(workdir: str, last_step: int) -> None:
     checkpoints._atomic_write(path, "".join(keep))
 
 
+@jax.jit
+def _all_finite(params) -> jax.Array:
+  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)]))
+
+
 def _params_finite(params) -> bool:
-  return bool(jax.jit(lambda p: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x))
-                                                   for x in jax.tree_util.tree_leaves(p)])))(params))
+  # One jitted function for the run: a jit of a fresh lambda here recompiled at every save.
+  return bool(_all_finite(params))
 
 
 def _warn_if_too_big_for_cpu(cfg) -> None:

@@ -235,3 +235,13 @@ def test_mjx_and_libero_configs_share_one_base_and_differ_only_in_their_data():
     mjx.get_config("huge")
   with pytest.raises(ValueError, match="unknown objective 'bert'"):
     libero.get_config("tiny,bert")
+
+
+def test_the_finite_params_guard_compiles_once_per_run():
+  """The guard runs at every save; it once jitted a fresh lambda per call and recompiled each time."""
+  from ddvla_jax import train as train_lib
+  params = {"a": jnp.ones((3, 2)), "b": {"c": jnp.zeros((4,))}}
+  before = train_lib._all_finite._cache_size()
+  assert train_lib._params_finite(params) and train_lib._params_finite(jax.tree_util.tree_map(lambda x: x + 1, params))
+  assert not train_lib._params_finite({"a": jnp.full((3, 2), jnp.nan), "b": {"c": jnp.zeros((4,))}})
+  assert train_lib._all_finite._cache_size() == before + 1
