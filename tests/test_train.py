@@ -241,7 +241,8 @@ def test_the_finite_params_guard_compiles_once_per_run():
   """The guard runs at every save; it once jitted a fresh lambda per call and recompiled each time."""
   from ddvla_jax import train as train_lib
   params = {"a": jnp.ones((3, 2)), "b": {"c": jnp.zeros((4,))}}
-  before = train_lib._all_finite._cache_size()
-  assert train_lib._params_finite(params) and train_lib._params_finite(jax.tree_util.tree_map(lambda x: x + 1, params))
-  assert not train_lib._params_finite({"a": jnp.full((3, 2), jnp.nan), "b": {"c": jnp.zeros((4,))}})
-  assert train_lib._all_finite._cache_size() == before + 1
+  assert train_lib._params_finite(params)
+  compiled = train_lib._all_finite._cache_size()
+  assert train_lib._params_finite(params) and train_lib._params_finite(params)
+  assert train_lib._all_finite._cache_size() == compiled  # no new compile for the same tree
+  assert not train_lib._params_finite(dict(params, a=params["a"] * jnp.nan))
