@@ -164,8 +164,11 @@ def test_write_read_roundtrip_exact_spec(jpeg_dir, png_dir, episodes):
     np.testing.assert_array_equal(ds.lowdim(1)["state"][t], raw[t]["observation"]["state"])
 
 
-def test_tfrecord_is_read_without_tensorflow(tmp_path, episodes, png_dir):
+def test_tfrecord_is_read_without_tensorflow(tmp_path, episodes, png_dir, capsys):
   d = rlds.write_episodes(str(tmp_path), episodes, image_size=SIZE, image_encoding="png", file_format="tfrecord")
+  # No tfds "Downloading and preparing dataset" line: nothing is downloaded.
+  shown = capsys.readouterr()
+  assert "download" not in (shown.out + shown.err).lower(), shown
   assert any(".tfrecord-" in f for f in os.listdir(d)) and not any("array_record" in f for f in os.listdir(d))
   ds = rlds.open_dataset(d)
   assert ds.file_format == "tfrecord"

@@ -113,6 +113,10 @@ def write_episodes(out_dir: str, episodes: Iterable[dict], *, name: str = "ddvla
         description=f"Episodes in the {SPEC_NAME} feature spec, written by ddvla_jax.")
     ns["_split_generators"] = lambda self, dl_manager: {split: generate()}
     ns["_generate_examples"] = lambda self: generate()
+    # tfds prints "Downloading and preparing dataset ..." and "... downloaded and prepared":
+    # nothing is downloaded here, and the callers say what they write.
+    ns["_log_download_bytes"] = lambda self: None
+    ns["_log_download_done"] = lambda self: None
 
   cls = types.new_class("_DdvlaRldsBuilder", (tfds.core.GeneratorBasedBuilder,),
                         {"skip_registration": True}, body)
