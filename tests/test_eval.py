@@ -30,6 +30,8 @@ def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, e
   # --nofigure: the figure costs two more compiles (env reset, traced decode); the slow test draws it.
   p = run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out1}", "--nofigure", env=env_vars)
   assert "suite spatial" in p.stdout and "all" in p.stdout
+  # The batched rollout shows a bar over its control steps while it runs (8 steps here).
+  assert "eval spatial" in p.stderr and "8/8" in p.stderr and "/4 done" in p.stderr, p.stderr[-1500:]
   r1 = results_lib.read_results(str(out1 / "results.json"))  # the shared schema, checked again
   assert r1["benchmark"] == "mjx" and r1["perturbation"] is None
   assert r1["suite"] == "spatial" and r1["episodes"] == 4 and r1["checkpoint_step"] == 16

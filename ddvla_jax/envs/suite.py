@@ -391,7 +391,8 @@ def make_env(suite: str, perturbation: str | None = None, image_size: int = 128,
 
 
 def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int = 8,
-            replan: int | None = None, max_steps: int | None = None, return_frames: bool = False):
+            replan: int | None = None, max_steps: int | None = None, return_frames: bool = False,
+            progress: Callable | None = None):
   """Runs policy + env for max_steps control steps inside one lax.scan.
 
   policy_fn(obs, rng) -> actions [B, chunk, 7], or (actions, decoded [B] bool)
@@ -400,7 +401,9 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   Finished episodes freeze (env.step keeps done envs unchanged). Returns a dict
   with success [B], done [B], steps [B], decode_failures [B] int32 (chunks
   planned for a running episode that did not decode; 0 for a plain policy),
-  state, and frames [T, B, V, H, W, 3] if asked.
+  state, and frames [T, B, V, H, W, 3] if asked. `progress(step, done, success)` (host function,
+  optional) is called at every policy query with the control step and the episodes finished
+  and succeeded so far (`jax.debug.callback`: a long batched eval shows it is moving).
   """
   replan = chunk if replan is None else int(replan)
   if not 1 <= replan <= chunk:
@@ -424,6 +427,9 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
       return a.astype(jnp.float32), failures + (~decoded & ~state.done).astype(jnp.int32)
 
     buf, failures = jax.lax.cond(t % replan == 0, plan, lambda _: (buf, failures), None)
+    if progress is not None:
+      jax.lax.cond(t % replan == 0, lambda: jax.debug.callback(progress, t, state.done.sum(), state.success.sum()),
+                   lambda: None)
     new = env.step(state, buf[:, t % replan])
     frames = new.obs["images"] if return_frames else None
     return (new, rng, buf, failures), frames

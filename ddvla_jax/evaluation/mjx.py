@@ -50,10 +50,11 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                    replan: Optional[int] = None, max_steps: Optional[int] = None, image_size: Optional[int] = None,
                    out_dir: Optional[str] = None, video: bool = False, videos_per_task: int = 2,
                    figure: bool = True, token_freq: Optional[np.ndarray] = None,
-                   decode_stats: bool = False) -> Dict[str, Any]:
+                   decode_stats: bool = False, progress: bool = True) -> Dict[str, Any]:
   """Runs every (task, init state) of `suite` in one batch; returns the results dict.
 
   decode_stats: add `result["decode_stats"]` (`_decode_stats`).
+  progress: a bar over the control steps of the batched rollout (episodes done / succeeded).
 
   image_size: env render size (default: `policy.source_image_size`, else the model's, at least 32).
   """
@@ -90,18 +91,32 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   # (seeds, determinism checks) reuse it.
   cache = policy.__dict__.setdefault("_rollout_cache", {})
   key = (id(env), tuple(instructions), replan, max_steps, tids_d.shape, str(getattr(tids_d, "sharding", "")))
+  steps = int(max_steps)
   t0 = time.perf_counter()
   if key not in cache:
+    # The compiled rollout reports to whichever bar is current (one compile serves every call).
+    holder = {"bar": None}
+
+    def report(t, done, succeeded):
+      if holder["bar"] is not None:
+        holder["bar"].update(int(t) - holder["bar"].n)
+        holder["bar"].set_postfix_str(f"{int(done)}/{len(tids)} done, {int(succeeded)} succeeded", refresh=False)
+
     # The params are an argument, not a closed-over constant (see Policy.policy_fn).
     run = jax.jit(lambda p, r, t, i: envs.rollout(env, policy.policy_fn(instructions, params=p, with_status=True),
                                                  r, t, i, chunk=policy.horizon, replan=replan,
-                                                 max_steps=max_steps, return_frames=False))
-    cache[key] = run.lower(policy.params, rng, tids_d, iids_d).compile()
-  compiled = cache[key]
+                                                 max_steps=max_steps, return_frames=False, progress=report))
+    cache[key] = (run.lower(policy.params, rng, tids_d, iids_d).compile(), holder)
+  compiled, holder = cache[key]
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
-  out = compiled(policy.params, rng, tids_d, iids_d)
-  success = np.asarray(jax.device_get(out["success"]))                                 # [N] bool
+  from tqdm import tqdm
+  with tqdm(total=steps, desc=f"eval {suite}", unit="step", disable=not progress or jax.process_index() != 0,
+            mininterval=2.0) as holder["bar"]:
+    out = compiled(policy.params, rng, tids_d, iids_d)
+    success = np.asarray(jax.device_get(out["success"]))                               # [N] bool
+    holder["bar"].update(steps - holder["bar"].n)
+  holder["bar"] = None
   failures = np.asarray(jax.device_get(out["decode_failures"]))                        # [N] int
   wall = time.perf_counter() - t0
   tasks = []
