@@ -30,11 +30,11 @@ _PRESETS = {
     "tiny": {"model.horizon": 2, "data.render_size": 32, "data.num_workers": 0, "data.augment": False,
              "optim.learning_rate": 3e-3, "optim.warmup_steps": 10, "optim.b2": 0.99,
              "train.steps": 60, "train.batch_size": 16, "train.log_every": 10, "train.save_every": 20},
-    # the laptop recipe: 2 CPU cores, about an hour end to end (docs/laptop.md); two cores, so the
-    # host pipeline runs in the train loop (num_workers 0); no augmentation: about one pass over
-    # the demos, so fitting them is the limit, not overfitting
+    # the laptop recipe: 2 CPU cores, ~70 min end to end with cached demos (docs/laptop.md); two cores, so the
+    # host pipeline runs in the train loop (num_workers 0); no augmentation (no per-step difference
+    # measured at 2400 steps; 5000 steps are ~6 passes over the demos, overfitting not yet checked)
     "mini": {"data.render_size": 64, "data.num_workers": 0, "data.augment": False, "optim.learning_rate": 3e-3,
-             "optim.warmup_steps": 100, "optim.b2": 0.99, "train.steps": 2400,
+             "optim.warmup_steps": 100, "optim.b2": 0.99, "train.steps": 5000,
              "train.batch_size": 32, "train.log_every": 50, "train.save_every": 500},
     "small": {},
     "smol": {},  # the small preset's settings; its tokenizer and template are set in get_config
