@@ -101,12 +101,16 @@ def test_train_and_benchmark_build_the_same_state_shardings(mesh, tmp_path, monk
   assert all(jax.tree_util.tree_leaves(same)) and jax.tree_util.tree_leaves(sh.params) == jax.tree_util.tree_leaves(bench_sh.params)
 
 
-def test_the_run_once_init_is_the_flax_init(mesh, full):
+def test_the_run_once_init_is_the_flax_init(mesh):
   """The init is compiled without the backend's expensive passes (a fifth of the compile time on
-  CPU); its values are still flax's init of the same key, up to the last bit."""
+  CPU); its values are still flax's init of the same key, up to the last bit. (A one-layer,
+  tower-less VLA: the reference is the slow default compile.)"""
   import flax.linen as nn
-  ref = jax.jit(lambda r: nn.unbox(vla_lib.init_params(TINY, r)))(jax.random.key(0))
-  for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(full[0].params), jax.tree_util.tree_leaves(ref)):
+  from ddvla_jax.models import llama as llama_lib
+  cfg = vla_lib.preset("tiny", vision=(), llm=llama_lib.LlamaConfig.tiny().replace(num_layers=1))
+  state, _ = ts.create_train_state(cfg, ts.OptimizerConfig(), mesh, jax.random.key(0))
+  ref = jax.jit(lambda r: nn.unbox(vla_lib.init_params(cfg, r)))(jax.random.key(0))
+  for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(state.params), jax.tree_util.tree_leaves(ref)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7, err_msg=jax.tree_util.keystr(path))
 
 
