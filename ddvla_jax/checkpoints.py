@@ -33,6 +33,7 @@ from __future__ import annotations
 import glob
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -308,6 +309,14 @@ def _quiet_abandoned_reads() -> None:
     prev(unraisable)
   hook._ddvla_quiet_reads = True
   sys.unraisablehook = hook
+  # The same reads, when they ran as asyncio Tasks, reach asyncio's logger instead ("Task exception
+  # was never retrieved" and the traceback), depending on which read failed first.
+  logging.getLogger("asyncio").addFilter(_drop_abandoned_read)
+
+
+def _drop_abandoned_read(record) -> bool:
+  exc = record.exc_info[1] if record.exc_info else None
+  return not (exc is not None and str(exc).startswith(_ABANDONED_READ))
 
 
 def _restore_failure(step_dir: str, e: BaseException) -> str:

@@ -292,6 +292,19 @@ def test_abandoned_sibling_reads_of_a_failed_restore_print_nothing(monkeypatch):
   sys.unraisablehook(ours)
   sys.unraisablehook(other)
   assert seen == [other]
+  # As asyncio Tasks, the same reads are logged by asyncio ("Task exception was never retrieved").
+  import logging
+  records = []
+  handler = logging.Handler()
+  handler.emit = records.append
+  log = logging.getLogger("asyncio")
+  log.addHandler(handler)
+  try:
+    for exc in (ours.exc_value, other.exc_value):
+      log.error("Task exception was never retrieved", exc_info=(type(exc), exc, None))
+  finally:
+    log.removeHandler(handler)
+  assert [r.exc_info[1] for r in records] == [other.exc_value]
 
 
 def test_a_non_finite_checkpoint_from_older_code_is_refused_on_resume(base, tmp_path, cache_env):
