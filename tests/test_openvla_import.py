@@ -328,7 +328,8 @@ def test_flow_head_takes_the_backbone_and_keeps_its_own_projections(ckpt, import
   importer once always derived the token head's action_embed / action_head and refused the tree."""
   import flax.linen as nn
   cfg = CFG.replace(action_head="flow")
-  init = nn.unbox(vla_lib.init_params(cfg, jax.random.key(5)))
+  abstract = jax.eval_shape(lambda: nn.unbox(vla_lib.init_params(cfg, jax.random.key(5))))
+  init = jax.tree_util.tree_map(lambda a: np.full(a.shape, 0.25, a.dtype), abstract)  # stands in for a random init
   params, report = openvla_w.load_openvla(ckpt[0], cfg, init)
   flat, flat_init, flat_tok = common.flatten(params), common.flatten(init), common.flatten(imported[0])
   assert not any(k.startswith(("action_embed", "action_head")) for k in flat)
@@ -338,7 +339,6 @@ def test_flow_head_takes_the_backbone_and_keeps_its_own_projections(ckpt, import
   for k in flat_tok:
     if k.startswith(("llm/", "tower_", "projector/")):
       np.testing.assert_array_equal(flat[k], flat_tok[k], err_msg=k)
-  x = _inputs(CFG)[:5]
-  noisy = np.zeros((2, cfg.horizon, cfg.action_dim), np.float32)
-  out = vla_lib.VLA(cfg).apply({"params": params}, *x, noisy, time=np.full((2,), 0.5, np.float32))
-  assert out.shape == (2, cfg.horizon, cfg.action_dim) and np.all(np.isfinite(np.asarray(out)))
+  # The tree is exactly the flow config's (common.assign checked it); the flow forward itself is
+  # tested in test_heads.py.
+  assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(init)
