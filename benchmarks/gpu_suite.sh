@@ -45,13 +45,18 @@ if [ -f jaxcache_carry/jaxcache.tgz ]; then
   tar xzf jaxcache_carry/jaxcache.tgz -C "$JAX_COMPILATION_CACHE_DIR" && \
     echo "compile cache seeded: $(ls "$JAX_COMPILATION_CACHE_DIR" | wc -l) entries"
 fi
+CACHE_SIG=""
 pack() {  # results (and the compile cache, if small enough) into $FINAL_OUT; a no-op without BUNDLE
   [ "$OUT" = "$FINAL_OUT" ] && return 0
   tar czf "$FINAL_OUT/results.tgz.tmp" -C "$OUT" . && mv "$FINAL_OUT/results.tgz.tmp" "$FINAL_OUT/results.tgz"
+  # The cache is packed again only when its listing changed: it can be far bigger than the results.
+  local sig; sig=$(ls -l --time-style=+%s "$JAX_COMPILATION_CACHE_DIR" | md5sum)
+  [ "$sig" = "$CACHE_SIG" ] && return 0
+  CACHE_SIG=$sig
   tar czf "$OUT.cache.tgz" -C "$JAX_COMPILATION_CACHE_DIR" . 2>/dev/null
   local mb=$(( $(stat -c %s "$OUT.cache.tgz" 2>/dev/null || echo 0) / 1048576 ))
   if [ "$mb" -lt 15 ]; then mv "$OUT.cache.tgz" "$FINAL_OUT/jaxcache.tgz"; else rm -f "$OUT.cache.tgz" "$FINAL_OUT/jaxcache.tgz"; fi
-  echo "compile cache: $(ls "$JAX_COMPILATION_CACHE_DIR" | wc -l) entries, ${mb} MiB packed" > "$FINAL_OUT/cache_size.txt"
+  echo "compile cache: $(ls "$JAX_COMPILATION_CACHE_DIR" | wc -l) entries, ${mb} MiB packed" | tee "$FINAL_OUT/cache_size.txt"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/nvidia_smi.txt" 2>/dev/null && cat "$OUT/nvidia_smi.txt"
 step() {  # step SECONDS NAME CMD...: run with a timeout, log to $OUT/NAME.log, print the JSON rows

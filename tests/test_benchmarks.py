@@ -421,6 +421,11 @@ def test_gpu_suite_bundles_its_files_and_carries_the_compile_cache(tmp_path):
     assert "./train.log" in t.getnames()
   with tarfile.open(out / "jaxcache.tgz") as t:
     assert "./entry-abc" in t.getnames()
+  # Two steps and a cache that did not change between them: the cache is packed once.
+  (tmp_path / "calls.txt").unlink()
+  r, calls = _gpu_suite("decode_batch", tmp_path)
+  assert r.returncode == 0 and len(calls) == 2, r.stderr
+  assert r.stdout.count("MiB packed") == 1, r.stdout
 
 
 def test_scripts_use_the_installed_library_not_sys_path():
