@@ -119,7 +119,7 @@ def resolve_data(cfg):
   if cfg.data.get("in_memory", False):
     # Raw arrays on disk (no TFDS needed), so a resume reads the demos its first start made.
     if jax.process_count() > 1:
-      return gen()  # each host makes its own; multi-host resumes are not served by this cache
+      return gen()  # each host makes its own (check_hosts_agree refuses copies that differ); no cache
     return generate.cached_episodes(out + "_npz", gen)
   done = os.path.join(out, "COMPLETE")
   if jax.process_index() == 0 and not os.path.exists(done):
@@ -133,6 +133,24 @@ def resolve_data(cfg):
     from jax.experimental import multihost_utils
     multihost_utils.sync_global_devices("mjx_demos")
   return os.path.join(out, _mjx_dataset_name(cfg), "1.0.0")
+
+
+def check_hosts_agree(fingerprint: str, cfg) -> None:
+  """Every host must train on the same demos: each derives the norm statistics and tokenizer
+  bounds from its own copy, so copies that differ would train on silently different
+  normalizations. `fingerprint` is `checkpoints.data_fingerprint`'s 16 hex digits."""
+  if jax.process_count() == 1:
+    return
+  from jax.experimental import multihost_utils
+  mine = np.frombuffer(bytes.fromhex(fingerprint), np.uint32)  # (2,)
+  every = np.asarray(multihost_utils.process_allgather(mine)).reshape(jax.process_count(), -1)
+  differ = [i for i in range(len(every)) if not np.array_equal(every[i], every[0])]
+  if differ:
+    hint = (" (in-memory MJX demos are made on each host, and MJX on a GPU is not bitwise reproducible: "
+            "write them once with data.in_memory=False to a filesystem all hosts share)"
+            if cfg.data.source == "mjx" and cfg.data.get("in_memory", False) else "")
+    raise TrainingError(f"the hosts' training data differ: process(es) {differ} read other episodes than "
+                        f"process 0 (dataset fingerprint){hint}")
 
 
 def _build_text_tokenizer(cfg, instructions):
@@ -372,6 +390,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   source = getattr(getattr(iterator, "dataset", None), "source", None) or pipeline.as_source(data_path)
   dataset = dict(checkpoints.data_fingerprint(source),
                  path=data_path if isinstance(data_path, str) else "(in memory)")
+  check_hosts_agree(dataset["fingerprint"], cfg)
   if resuming:
     # The workdir's identity is checked before anything is written: a run on other data
     # must not redescribe the existing checkpoints (or train on with other statistics).

@@ -246,3 +246,26 @@ def test_the_finite_params_guard_compiles_once_per_run():
   assert train_lib._params_finite(params) and train_lib._params_finite(params)
   assert train_lib._all_finite._cache_size() == compiled  # no new compile for the same tree
   assert not train_lib._params_finite(dict(params, a=params["a"] * jnp.nan))
+
+
+def test_hosts_that_read_different_demos_are_refused(monkeypatch):
+  """Each host derives norm stats and tokenizer bounds from its own copy of the data, so a host
+  whose copy differs (per-host in-memory MJX demos on GPUs) must stop the run, not train on."""
+  import numpy as np
+  from jax.experimental import multihost_utils
+  from ddvla_jax import train
+  from configs import mjx
+  cfg = mjx.get_config("tiny")
+  cfg.data.in_memory = True
+  mine = "0123456789abcdef"
+  train.check_hosts_agree(mine, cfg)  # one process: nothing to compare
+  monkeypatch.setattr(train.jax, "process_count", lambda: 3)
+  gathered = {}
+  def allgather(x):
+    gathered["x"] = x
+    return np.stack([x, x, gathered.get("other", x)])
+  monkeypatch.setattr(multihost_utils, "process_allgather", allgather)
+  train.check_hosts_agree(mine, cfg)  # all three agree
+  gathered["other"] = np.frombuffer(bytes.fromhex("0123456789abcdee"), np.uint32)
+  with pytest.raises(train.TrainingError, match=r"process\(es\) \[2\] read other episodes.*in-memory MJX demos"):
+    train.check_hosts_agree(mine, cfg)
