@@ -24,9 +24,9 @@ EVAL_ARGS = ("--suite=spatial", "--tasks=0,3", "--episodes_per_task=2", "--max_s
 TIMINGS = ("wall_time_s", "compile_time_s", "date")
 
 
-def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, env_vars):
+def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
   from ddvla_jax.evaluation import results as results_lib
-  out1, out2 = tmp_path / "r1", tmp_path / "r2"
+  out1 = tmp_path / "r1"
   # --nofigure: the figure costs two more compiles (env reset, traced decode); the slow test draws it.
   p = run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out1}", "--nofigure", env=env_vars)
   assert "suite spatial" in p.stdout and "all" in p.stdout
@@ -40,6 +40,14 @@ def test_eval_from_workdir_alone_is_valid_and_deterministic(workdir, tmp_path, e
   assert r1["decoder"]["steps"] == 12 and r1["decoder"]["remask"] is True
   for key in ("seeds", "device", "date", "wall_time_s", "compile_time_s", "success_rate"):
     assert key in r1
+
+
+@pytest.mark.slow  # two evals (the second from the compile cache): ~40 s more than the test above
+def test_eval_reruns_give_the_same_results(workdir, tmp_path, env_vars):
+  from ddvla_jax.evaluation import results as results_lib
+  out1, out2 = tmp_path / "r1", tmp_path / "r2"
+  run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out1}", "--nofigure", env=env_vars)
+  r1 = results_lib.read_results(str(out1 / "results.json"))
   # The same seed again gives the same results. The rerun loads its compiled rollout from the
   # persistent compilation cache the first run wrote (measured: 25 s instead of a 155 s compile).
   run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out2}", "--nofigure", env=env_vars)

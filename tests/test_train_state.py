@@ -73,9 +73,14 @@ def test_train_and_benchmark_build_the_same_state_shardings(mesh, tmp_path, monk
   built = []
   real = ts.create_train_state
 
+  class Built(Exception):
+    pass
+
   def spy(*args, **kwargs):
     out = real(*args, **kwargs)
     built.append(out)
+    if len(built) == 1:
+      raise Built  # train's state is what is compared: its step compile is not needed here
     return out
 
   monkeypatch.setattr(ts, "create_train_state", spy)
@@ -84,7 +89,8 @@ def test_train_and_benchmark_build_the_same_state_shardings(mesh, tmp_path, monk
   cfg.data.rlds_dir = write_tiny_dataset(tmp_path / "data")
   cfg.mesh.fsdp = 4
   cfg.train.steps = cfg.optim.total_steps = 1
-  train.train(cfg, str(tmp_path / "wd"))
+  with pytest.raises(Built):
+    train.train(cfg, str(tmp_path / "wd"))
   assert len(built) == 1
   state, sh = built[0]
   train_mesh = jax.tree_util.tree_leaves(sh.params)[0].mesh
