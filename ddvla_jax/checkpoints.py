@@ -231,9 +231,14 @@ class Checkpointer:
     self.directory = os.path.abspath(os.path.join(workdir, CKPT_DIR))
     if read_only and not os.path.isdir(self.directory):
       raise CheckpointError(f"no checkpoints in {workdir!r}: {self.directory} does not exist")
+    if read_only:  # the values orbax would set itself, each with a WARNING line saying so
+      max_to_keep, interval = None, 0
+      logging.getLogger("absl").addFilter(_drop_read_only_note)
+    else:
+      interval = 1
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=not read_only,
                                            enable_async_checkpointing=async_save, read_only=read_only,
-                                           cleanup_tmp_directories=not read_only)
+                                           cleanup_tmp_directories=not read_only, save_interval_steps=interval)
     self.manager = ocp.CheckpointManager(self.directory, options=options,
                                          item_names=("params", "opt_state", "extra"))
 
@@ -292,6 +297,12 @@ class Checkpointer:
 
 
 _ABANDONED_READ = "Encountered error while reading array index"
+
+
+def _drop_read_only_note(record) -> bool:
+  """orbax warns on every read-only open ("Given directory is read only=..."); eval, serve and
+  diagnose always open read-only, so the line says nothing to their users."""
+  return not str(record.msg).startswith("Given directory is read only")
 
 
 def _quiet_abandoned_reads() -> None:

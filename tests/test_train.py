@@ -269,3 +269,28 @@ def test_hosts_that_read_different_demos_are_refused(monkeypatch):
   gathered["other"] = np.frombuffer(bytes.fromhex("0123456789abcdee"), np.uint32)
   with pytest.raises(train.TrainingError, match=r"process\(es\) \[2\] read other episodes.*in-memory MJX demos"):
     train.check_hosts_agree(mine, cfg)
+
+
+def test_a_read_only_checkpointer_logs_no_warnings(tmp_path):
+  """eval, serve and diagnose open checkpoints read-only: orbax's notes that it turned off
+  saving and deletion for that (three absl WARNING lines per start) are not the user's concern."""
+  import logging
+  from ddvla_jax import checkpoints
+  ckpt = checkpoints.Checkpointer(str(tmp_path), async_save=False)
+  ckpt.save(1, {"w": jnp.ones((2,))}, {"m": jnp.zeros((2,))}, {"step": 1, "data": {}})
+  ckpt.close()
+  records = []
+
+  class Keep(logging.Handler):
+    def emit(self, record):
+      records.append(record)
+
+  h = Keep(level=logging.WARNING)
+  logging.getLogger().addHandler(h)
+  try:
+    ckpt = checkpoints.Checkpointer(str(tmp_path), read_only=True)
+    assert ckpt.latest_step() == 1
+    ckpt.close()
+  finally:
+    logging.getLogger().removeHandler(h)
+  assert [r.getMessage() for r in records if r.levelno >= logging.WARNING] == []
