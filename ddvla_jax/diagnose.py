@@ -98,8 +98,9 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   if args.demo_seed in (0, 1):
     p.error(f"--demo_seed={args.demo_seed} is not held out (0: evaluation tables, 1: training demos)")
-  from ddvla_jax import checkpoints
+  from ddvla_jax import checkpoints, compile_cache
   from ddvla_jax.envs import generate
+  compile_cache.enable()
   from ddvla_jax.policy import Policy
   try:
     generate.suite_names(args.suite)

@@ -118,7 +118,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                       stream=sys.stderr)
   logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's read-only notices
-  from ddvla_jax import checkpoints
+  from ddvla_jax import checkpoints, compile_cache
+  compile_cache.enable()
   from ddvla_jax.policy import Policy
   from ddvla_jax.serving.server import KeyMap, PolicyServer
 

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from ddvla_jax import checkpoints, decoding, sharding, text, train_step as ts
+from ddvla_jax import checkpoints, compile_cache, decoding, sharding, text, train_step as ts
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.policy_spec import PolicySpec, codec_for_objective
 from ddvla_jax.tokenizer import ActionTokenizer, ContinuousActions, codec_from_dict
@@ -614,6 +614,7 @@ def main(argv):
   sharding.maybe_initialize_distributed()
   # orbax logs every file operation at INFO through absl; keep the console for the progress bar.
   logging.set_verbosity(logging.WARNING)
+  compile_cache.enable()  # a resume or a rerun loads its compiled step instead of compiling it again
   try:
     train(_CONFIG.value, _WORKDIR.value, step=_STEP.value, fallback=_FALLBACK.value)
   except Diverged as e:

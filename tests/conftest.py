@@ -5,6 +5,9 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
 os.environ.setdefault("MUJOCO_GL", "egl")
+# The tools' default compile cache lives under ~/.cache (ddvla_jax/compile_cache.py): tests that want
+# one pass JAX_COMPILATION_CACHE_DIR (jax_cache_env below), the rest compile as on a fresh machine.
+os.environ.setdefault("DDVLA_COMPILE_CACHE", "off")
 
 import ddvla_jax  # noqa: E402,F401  (applies XLA flag fix-ups before jax starts)
 

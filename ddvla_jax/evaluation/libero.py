@@ -354,8 +354,9 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
 def cli_main(argv: Sequence[str]) -> None:
   """`app.run` main: `run`, with every error as one line on stderr and exit code 2."""
   from absl import logging
-  from ddvla_jax import checkpoints
+  from ddvla_jax import checkpoints, compile_cache
   logging.set_verbosity(logging.WARNING)  # as the MJX eval: no absl INFO lines (jax backend probing) on the console
+  compile_cache.enable()
   try:
     run(argv)
   except IncompleteRun as e:

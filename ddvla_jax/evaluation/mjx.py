@@ -241,8 +241,9 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
 
 def cli_main(argv: Sequence[str]) -> None:
   """`app.run` main: `run`, with every error as one line on stderr and exit code 2."""
-  from ddvla_jax import checkpoints
+  from ddvla_jax import checkpoints, compile_cache
   logging.set_verbosity(logging.WARNING)
+  compile_cache.enable()  # the rollout's compile (env reset + step + policy) is the eval's largest fixed cost
   try:
     run(argv)
   except (EvalError, checkpoints.CheckpointError, ValueError, FileNotFoundError) as e:
