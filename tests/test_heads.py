@@ -257,3 +257,20 @@ def test_rollout_counts_the_chunks_that_did_not_decode():
   plain = suite_lib.rollout(Env(), lambda obs, rng: jnp.zeros((2, 2, 7)), jax.random.key(0), ids, ids, chunk=2,
                             max_steps=6)
   assert np.asarray(plain["decode_failures"]).tolist() == [0, 0]
+
+
+def test_the_fast_bpe_fit_is_the_same_in_every_process():
+  """Each host fits the FAST BPE on its own copy of the data (train.py checks that the copies
+  agree): the fit itself must not depend on the process (the BPE trainer is Rust code with
+  per-process hash seeds), or hosts would train on different token ids."""
+  import subprocess
+  import sys
+  code = ("import hashlib, numpy as np; from ddvla_jax.fast import FastTokenizer; "
+          "from ddvla_jax.tokenizer import ActionTokenizer; rng = np.random.default_rng(0); "
+          "t = np.linspace(0, 1, 8)[None, :, None]; "
+          "c = (np.sin(t * rng.uniform(1, 6, (2000, 1, 7)) + rng.uniform(0, 6, (2000, 1, 7))) * 0.8).astype(np.float32); "
+          "tok = FastTokenizer.fit(c, ActionTokenizer.from_stats(-np.ones(7), np.ones(7)), vocab_size=512); "
+          "print(hashlib.sha256(tok.bpe_json.encode()).hexdigest())")
+  fits = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         timeout=120).stdout.strip() for _ in range(3)}
+  assert len(fits) == 1, fits
