@@ -35,6 +35,7 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tupl
 import jax
 import numpy as np
 
+from ddvla_jax import compile_cache
 from ddvla_jax.fileio import atomic_write
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:
@@ -61,7 +62,7 @@ def apply_common_args(args: argparse.Namespace, *, repeats: int = 10, warmup: in
   if args.repeats < 1 or args.warmup < 0:
     raise ValueError(f"--repeats must be >= 1 and --warmup >= 0; got {args.repeats}, {args.warmup}")
   if getattr(args, "compile_cache", None):
-    jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+    compile_cache.use(args.compile_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 

@@ -231,14 +231,12 @@ class Checkpointer:
     self.directory = os.path.abspath(os.path.join(workdir, CKPT_DIR))
     if read_only and not os.path.isdir(self.directory):
       raise CheckpointError(f"no checkpoints in {workdir!r}: {self.directory} does not exist")
-    if read_only:  # the values orbax would set itself, each with a WARNING line saying so
-      max_to_keep, interval = None, 0
+    # Read-only: the values orbax would set itself, each with a WARNING line saying so.
+    keep = dict(max_to_keep=None, save_interval_steps=0) if read_only else dict(max_to_keep=max_to_keep)
+    if read_only:
       logging.getLogger("absl").addFilter(_drop_read_only_note)
-    else:
-      interval = 1
-    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=not read_only,
-                                           enable_async_checkpointing=async_save, read_only=read_only,
-                                           cleanup_tmp_directories=not read_only, save_interval_steps=interval)
+    options = ocp.CheckpointManagerOptions(create=not read_only, enable_async_checkpointing=async_save,
+                                           read_only=read_only, cleanup_tmp_directories=not read_only, **keep)
     self.manager = ocp.CheckpointManager(self.directory, options=options,
                                          item_names=("params", "opt_state", "extra"))
 

@@ -22,16 +22,22 @@ OFF = ("", "0", "off", "false", "no")
 def enable() -> Optional[str]:
   """Turns the cache on for this process (before the first compile); returns its directory,
   or None when it is off or cannot be created (the run then compiles as before)."""
-  import jax
   if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     return os.environ["JAX_COMPILATION_CACHE_DIR"]
   d = os.environ.get("DDVLA_COMPILE_CACHE", DEFAULT_DIR)
   if d.strip().lower() in OFF:
     return None
-  d = os.path.expanduser(d)
+  return use(d)
+
+
+def use(directory: str) -> Optional[str]:
+  """Points jax's persistent cache at `directory` (created if missing); returns it, or None when
+  it cannot be created (e.g. a read-only home: a cache is a speed-up, never a reason to fail)."""
+  import jax
+  d = os.path.expanduser(directory)
   try:
     os.makedirs(d, exist_ok=True)
   except OSError:
-    return None  # e.g. a read-only home: a cache is a speed-up, never a reason to fail
+    return None
   jax.config.update("jax_compilation_cache_dir", d)
   return d

@@ -262,7 +262,6 @@ def test_hosts_that_read_different_demos_are_refused(monkeypatch):
   monkeypatch.setattr(train.jax, "process_count", lambda: 3)
   gathered = {}
   def allgather(x):
-    gathered["x"] = x
     return np.stack([x, x, gathered.get("other", x)])
   monkeypatch.setattr(multihost_utils, "process_allgather", allgather)
   train.check_hosts_agree(mine, cfg)  # all three agree
