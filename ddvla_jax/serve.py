@@ -117,7 +117,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   args = build_parser().parse_args(argv)
   logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                       stream=sys.stderr)
-  logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's read-only notices
+  # orbax logs every checkpoint open at absl INFO (30 lines); its warnings still show, and the
+  # read-only notes are dropped where the checkpoint is opened (checkpoints.Checkpointer).
+  logging.getLogger("absl").setLevel(max(logging.WARNING, logging.getLogger().level))
   from ddvla_jax import checkpoints, compile_cache
   compile_cache.enable()
   from ddvla_jax.policy import Policy
