@@ -28,7 +28,9 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
   from ddvla_jax.evaluation import results as results_lib
   out1 = tmp_path / "r1"
   # --nofigure: the figure costs two more compiles (env reset, traced decode); the slow test draws it.
-  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out1}", "--nofigure", env=env_vars)
+  # --video films one episode per task inside the scored rollout (no second rollout to compile).
+  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={out1}", "--nofigure",
+                 "--video", "--videos_per_task=1", env=env_vars)
   assert "suite spatial" in p.stdout and "all" in p.stdout
   # The batched rollout shows a bar over its control steps while it runs (8 steps here).
   assert "eval spatial" in p.stderr and "8/8" in p.stderr and "/4 done" in p.stderr, p.stderr[-1500:]
@@ -40,6 +42,15 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
   assert r1["decoder"]["steps"] == 12 and r1["decoder"]["remask"] is True
   for key in ("seeds", "device", "date", "wall_time_s", "compile_time_s", "success_rate"):
     assert key in r1
+  # Each video is the scored episode: its outcome is the table's, and it stops where the episode did.
+  from PIL import Image
+  videos = json.loads((out1 / "videos.json").read_text())
+  assert [(v["task_id"], v["init_id"]) for v in videos] == [(0, 0), (3, 0)]
+  by_task = {t["task_id"]: t["success_by_init"] for t in r1["tasks"]}
+  for v in videos:
+    assert v["success"] == bool(by_task[v["task_id"]][v["init_id"]]), v
+    assert 1 <= v["frames"] == min(v["steps"], 8), v
+    assert Image.open(out1 / v["file"]).n_frames == v["frames"], v
 
 
 @pytest.mark.slow  # two evals (the second from the compile cache): ~40 s more than the test above

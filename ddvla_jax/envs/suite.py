@@ -392,7 +392,7 @@ def make_env(suite: str, perturbation: str | None = None, image_size: int = 128,
 
 def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int = 8,
             replan: int | None = None, max_steps: int | None = None, return_frames: bool = False,
-            progress: Callable | None = None):
+            progress: Callable | None = None, film: Sequence[int] | None = None):
   """Runs policy + env for max_steps control steps inside one lax.scan.
 
   policy_fn(obs, rng) -> actions [B, chunk, 7], or (actions, decoded [B] bool)
@@ -401,7 +401,9 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   Finished episodes freeze (env.step keeps done envs unchanged). Returns a dict
   with success [B], done [B], steps [B], decode_failures [B] int32 (chunks
   planned for a running episode that did not decode; 0 for a plain policy),
-  state, and frames [T, B, V, H, W, 3] if asked. `progress(step, done, success)` (host function,
+  state, and frames [T, B, V, H, W, 3] if asked; `film` (batch indices, static) returns
+  frames [T, len(film), V, H, W, 3] of those episodes only, so the filmed episodes are the
+  scored ones and not a second rollout. `progress(step, done, success)` (host function,
   optional) is called at every policy query with the control step and the episodes finished
   and succeeded so far (`jax.debug.callback`: a long batched eval shows it is moving).
   """
@@ -414,6 +416,9 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
     max_steps = int(np.max(env.max_steps(ids)))
   state = env.reset(rng, task_ids, init_ids)
   B = state.task_ids.shape[0]
+  film_idx = None if film is None or return_frames else np.asarray(film, np.int32)
+  if film_idx is not None and (film_idx.ndim != 1 or not np.all((0 <= film_idx) & (film_idx < B))):
+    raise ValueError(f"film must be batch indices in [0, {B}); got {np.asarray(film).tolist()}")
 
   def body(carry, t):
     state, rng, buf, failures = carry
@@ -431,12 +436,12 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
       jax.lax.cond(t % replan == 0, lambda: jax.debug.callback(progress, t, state.done.sum(), state.success.sum()),
                    lambda: None)
     new = env.step(state, buf[:, t % replan])
-    frames = new.obs["images"] if return_frames else None
+    frames = new.obs["images"] if return_frames else (new.obs["images"][film_idx] if film_idx is not None else None)
     return (new, rng, buf, failures), frames
 
   carry0 = (state, rng, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
   (state, _, _, failures), frames = jax.lax.scan(body, carry0, jnp.arange(max_steps))
   out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
-  if return_frames:
+  if return_frames or film_idx is not None:
     out["frames"] = frames
   return out

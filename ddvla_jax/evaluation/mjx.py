@@ -89,8 +89,13 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     tids_d, iids_d = jnp.asarray(tids), jnp.asarray(iids)
   # One compiled rollout per (policy, env, episode set): repeated evaluations
   # (seeds, determinism checks) reuse it.
+  # --video films the first videos_per_task episodes of each task inside the scored rollout.
+  film = None
+  if video and out_dir:
+    n = min(videos_per_task, episodes_per_task)
+    film = tuple(int(i) for t in task_list for i in np.where(tids == t)[0][:n]) or None
   cache = policy.__dict__.setdefault("_rollout_cache", {})
-  key = (id(env), tuple(instructions), replan, max_steps, tids_d.shape, str(getattr(tids_d, "sharding", "")))
+  key = (id(env), tuple(instructions), replan, max_steps, tids_d.shape, str(getattr(tids_d, "sharding", "")), film)
   steps = int(max_steps)
   t0 = time.perf_counter()
   if key not in cache:
@@ -105,7 +110,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     # The params are an argument, not a closed-over constant (see Policy.policy_fn).
     run = jax.jit(lambda p, r, t, i: envs.rollout(env, policy.policy_fn(instructions, params=p, with_status=True),
                                                  r, t, i, chunk=policy.horizon, replan=replan,
-                                                 max_steps=max_steps, return_frames=False, progress=report))
+                                                 max_steps=max_steps, film=film, progress=report))
     cache[key] = (run.lower(policy.params, rng, tids_d, iids_d).compile(), holder)
   compiled, holder = cache[key]
   compile_s = time.perf_counter() - t0
@@ -137,32 +142,30 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
   if out_dir:
     os.makedirs(out_dir, exist_ok=True)
-    if video:
-      _write_videos(env, policy, task_list, instructions, tids, episodes_per_task, videos_per_task,
-                    seed, replan, max_steps, out_dir)
+    if film:
+      _write_videos(np.asarray(jax.device_get(out["frames"])), film, success,
+                    np.asarray(jax.device_get(out["steps"])), instructions, tids, iids, out_dir)
     if figure and token_freq is not None:
       _write_figure(env, policy, tids, iids, instructions, token_freq, out_dir, seed)
   return result
 
 
-def _write_videos(env, policy, task_list, instructions, tids, per_task, videos_per_task, seed,
-                  replan, max_steps, out_dir):
-  from ddvla_jax import envs
+def _write_videos(frames, film, success, steps, instructions, tids, iids, out_dir):
+  """frames [T, F, V, H, W, 3] of the scored episodes `film` (batch indices) -> one video each,
+  cut where the episode ended, labelled with its scored outcome, and OUT/videos.json listing them."""
+  import json
   from ddvla_jax.envs import video as video_lib
-  n = min(videos_per_task, per_task)
-  sel = np.concatenate([np.where(tids == t)[0][:n] for t in task_list])
-  sub_instr = [instructions[i] for i in sel]
-  out = jax.jit(lambda p, r: envs.rollout(env, policy.policy_fn(sub_instr, params=p), r, jnp.asarray(tids[sel]),
-                                          jnp.asarray(sel % per_task, jnp.int32), chunk=policy.horizon,
-                                          replan=replan, max_steps=max_steps, return_frames=True))(
-      policy.params, jax.random.key(seed))
-  frames = np.asarray(out["frames"])       # [T, B, V, H, W, 3]
-  success = np.asarray(out["success"])
-  for j, i in enumerate(sel):
-    label = f"{sub_instr[j]} | {'success' if success[j] else 'failure'}"
-    clip = [video_lib.annotate(video_lib.hstack_views(f), label) for f in frames[:, j]]
-    video_lib.write_video(os.path.join(out_dir, f"task{int(tids[i]):02d}_init{int(i % per_task):02d}.mp4"),
-                          np.stack(clip), fps=20)
+  rows = []
+  for j, i in enumerate(film):
+    label = f"{instructions[i]} | {'success' if success[i] else 'failure'}"
+    n = int(np.clip(steps[i], 1, frames.shape[0]))  # a finished episode's later frames are frozen copies
+    clip = [video_lib.annotate(video_lib.hstack_views(f), label) for f in frames[:n, j]]
+    path = video_lib.write_video(os.path.join(out_dir, f"task{int(tids[i]):02d}_init{int(iids[i]):02d}.mp4"),
+                                 np.stack(clip), fps=20)
+    rows.append({"file": os.path.basename(path), "task_id": int(tids[i]), "init_id": int(iids[i]),
+                 "success": bool(success[i]), "steps": int(steps[i]), "frames": n})
+  with open(os.path.join(out_dir, "videos.json"), "w") as f:
+    json.dump(rows, f, indent=1)
 
 
 def _first_observations(env, tids, iids, instructions, seed) -> Dict[str, Any]:
