@@ -416,8 +416,9 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
     max_steps = int(np.max(env.max_steps(ids)))
   state = env.reset(rng, task_ids, init_ids)
   B = state.task_ids.shape[0]
-  film_idx = None if film is None or return_frames else np.asarray(film, np.int32)
-  if film_idx is not None and (film_idx.ndim != 1 or not np.all((0 <= film_idx) & (film_idx < B))):
+  # The batch rows whose frames the scan returns: all, the filmed ones, or none.
+  rows = slice(None) if return_frames else (None if film is None else np.asarray(film, np.int32))
+  if isinstance(rows, np.ndarray) and (rows.ndim != 1 or not np.all((0 <= rows) & (rows < B))):
     raise ValueError(f"film must be batch indices in [0, {B}); got {np.asarray(film).tolist()}")
 
   def body(carry, t):
@@ -436,12 +437,12 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
       jax.lax.cond(t % replan == 0, lambda: jax.debug.callback(progress, t, state.done.sum(), state.success.sum()),
                    lambda: None)
     new = env.step(state, buf[:, t % replan])
-    frames = new.obs["images"] if return_frames else (new.obs["images"][film_idx] if film_idx is not None else None)
+    frames = None if rows is None else new.obs["images"][rows]
     return (new, rng, buf, failures), frames
 
   carry0 = (state, rng, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
   (state, _, _, failures), frames = jax.lax.scan(body, carry0, jnp.arange(max_steps))
   out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
-  if return_frames or film_idx is not None:
+  if rows is not None:
     out["frames"] = frames
   return out

@@ -87,13 +87,13 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     iids_d = jax.device_put(iids, sharding.batch_sharding(mesh, 1))
   else:
     tids_d, iids_d = jnp.asarray(tids), jnp.asarray(iids)
-  # One compiled rollout per (policy, env, episode set): repeated evaluations
-  # (seeds, determinism checks) reuse it.
   # --video films the first videos_per_task episodes of each task inside the scored rollout.
   film = None
   if video and out_dir:
     n = min(videos_per_task, episodes_per_task)
     film = tuple(int(i) for t in task_list for i in np.where(tids == t)[0][:n]) or None
+  # One compiled rollout per (policy, env, episode set): repeated evaluations
+  # (seeds, determinism checks) reuse it.
   cache = policy.__dict__.setdefault("_rollout_cache", {})
   key = (id(env), tuple(instructions), replan, max_steps, tids_d.shape, str(getattr(tids_d, "sharding", "")), film)
   steps = int(max_steps)
