@@ -224,6 +224,15 @@ class Policy:
     actions, ok = self.action_tokenizer.decode_status(out)
     return actions, ok, out, trace
 
+  def act_per_row(self, params, inputs: Dict[str, Array], keys: Array):
+    """`act` with a PRNG key per row (`keys`: key array [B]): row i is what `act` gives for
+    that row alone with keys[i], whoever its batch mates are (a vmap of batch-of-one calls).
+    Returns (actions [B, H, D] float32, decoded [B] bool, decoder output [B, ...]); no trace."""
+    def row(inp, key):
+      actions, ok, out, _ = self.act(params, jax.tree.map(lambda x: x[None], inp), key)
+      return actions[0], ok[0], jax.tree.map(lambda x: x[0], out)
+    return jax.vmap(row)(inputs, keys)
+
   def _infer_impl(self, params, images, proprio, prompt_ids, prompt_valid, rng):
     return self.act(params, self.model_inputs(images, proprio, prompt_ids, prompt_valid), rng)
 
@@ -313,6 +322,8 @@ class Policy:
                 with_status: bool = False) -> Callable[[Dict[str, Array], Array], Any]:
     """A pure `(obs {"images", "proprio"}, rng) -> actions [B, H, 7]` for jitted rollouts
     (`with_status`: `(actions, decoded [B] bool)`, see `act`; envs.rollout counts the failures).
+    `rng` is one key for the batch, or a key array [B] (what envs.rollout passes): then each
+    row decodes with its own key (`act_per_row`).
 
     Instructions (strings cannot enter jit) are tokenized once here. Inside a jitted
     rollout pass the params in as `params` (the jitted function's argument): closed-over
@@ -324,7 +335,9 @@ class Policy:
     params = self.params if params is None else params
 
     def fn(obs, rng):
-      actions, ok, _, _ = self.act(params, self.model_inputs(obs["images"], obs.get("proprio"), ids, valid), rng)
+      inputs = self.model_inputs(obs["images"], obs.get("proprio"), ids, valid)
+      per_row = jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.ndim == 1
+      actions, ok = (self.act_per_row(params, inputs, rng) if per_row else self.act(params, inputs, rng))[:2]
       return (actions, ok) if with_status else actions
     return fn
 

@@ -111,3 +111,58 @@ def test_policy_fn_takes_params_as_an_argument_so_rollouts_do_not_embed_weights(
   np.testing.assert_array_equal(np.asarray(compiled(policy.params, obs, rng)), np.asarray(closed(obs, rng)))
   other = jax.tree_util.tree_map(lambda x: x * 0.5, policy.params)
   assert not np.array_equal(np.asarray(compiled(other, obs, rng)), np.asarray(compiled(policy.params, obs, rng)))
+
+
+def test_policy_fn_with_a_key_per_row_decodes_each_row_as_if_alone(policy):
+  """A key array [B] (what envs.rollout passes) gives row i exactly `infer` of row i alone
+  with keys[i]: an episode's actions do not depend on its batch mates."""
+  obs = _obs(b=2, size=policy.image_size)
+  fn = jax.jit(policy.policy_fn(INSTR))
+  keys = jax.random.split(jax.random.key(7), 2)
+  both = np.asarray(fn({"images": obs["images"], "proprio": obs["proprio"]}, keys))
+  for i in range(2):
+    alone = policy.infer({k: v[i:i + 1] for k, v in obs.items()}, rng=keys[i])
+    np.testing.assert_allclose(both[i], alone[0], atol=1e-6)
+  # The keys matter (Gumbel sampling): another key for row 1 changes its chunk, not row 0's.
+  other = np.asarray(fn({"images": obs["images"], "proprio": obs["proprio"]},
+                        jax.random.split(jax.random.key(8), 2).at[0].set(keys[0])))
+  np.testing.assert_allclose(other[0], both[0], atol=1e-6)
+  assert not np.allclose(other[1], both[1])
+
+
+def test_rollout_gives_an_episode_the_same_noise_in_any_batch(policy):
+  """envs.rollout folds (rng, task, init, step) into a key per episode: an episode's rollout is
+  the same alone as beside others (eval --tasks=3 reproduces task 3 of the full table)."""
+  import flax
+  from ddvla_jax.envs import suite as suite_lib
+
+  @flax.struct.dataclass
+  class State:  # the env integrates the actions: its final state records every chunk taken
+    task_ids: jax.Array
+    obs: dict
+    done: jax.Array
+    success: jax.Array
+    steps: jax.Array
+    total: jax.Array
+
+  class Env:
+    def reset(self, rng, task_ids, init_ids):
+      b = len(task_ids)
+      views = np.random.default_rng(0).integers(0, 255, (2, 2, 2, 16, 16, 3), dtype=np.uint8)  # per (task, init)
+      obs = {"images": jax.numpy.asarray(views[task_ids, init_ids]), "proprio": jax.numpy.zeros((b, 8))}
+      z = jax.numpy.zeros(b, jax.numpy.int32)
+      return State(task_ids=jax.numpy.asarray(task_ids), obs=obs, done=z > 0, success=z > 0, steps=z,
+                   total=jax.numpy.zeros((b, 7)))
+
+    def step(self, state, action):
+      return state.replace(steps=state.steps + 1, total=state.total + action)
+
+  def run(tids, iids):
+    tids, iids = np.asarray(tids, np.int32), np.asarray(iids, np.int32)
+    fn = policy.policy_fn([INSTR[int(t)] for t in tids])
+    return np.asarray(suite_lib.rollout(Env(), fn, jax.random.key(3), tids, iids, chunk=2, max_steps=4)["state"].total)
+
+  many = run([0, 1, 1], [0, 0, 1])
+  np.testing.assert_allclose(run([1], [1])[0], many[2], atol=1e-5)
+  np.testing.assert_allclose(run([1, 0], [1, 0]), many[[2, 0]], atol=1e-5)
+  assert not np.allclose(many[1], many[2])  # same task, other init: other noise

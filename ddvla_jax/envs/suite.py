@@ -395,9 +395,14 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
             progress: Callable | None = None, film: Sequence[int] | None = None):
   """Runs policy + env for max_steps control steps inside one lax.scan.
 
-  policy_fn(obs, rng) -> actions [B, chunk, 7], or (actions, decoded [B] bool)
+  policy_fn(obs, keys) -> actions [B, chunk, 7], or (actions, decoded [B] bool)
   for a policy whose output can fail to decode (the FAST head); it is called
   every `replan` steps (default: chunk) and its chunk executed open loop.
+  `keys` is a PRNG key array [B], one per episode: fold_in(rng, task, init, control
+  step). An episode's rollout therefore depends on (rng, task, init) only, not on
+  which other episodes share the batch (a subset of tasks, a filmed or sharded
+  batch gives each episode the same noise), provided the policy decodes each row
+  with its own key (`Policy.policy_fn` does).
   Finished episodes freeze (env.step keeps done envs unchanged). Returns a dict
   with success [B], done [B], steps [B], decode_failures [B] int32 (chunks
   planned for a running episode that did not decode; 0 for a plain policy),
@@ -416,17 +421,20 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
     max_steps = int(np.max(env.max_steps(ids)))
   state = env.reset(rng, task_ids, init_ids)
   B = state.task_ids.shape[0]
+  if not jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key):
+    rng = jax.random.wrap_key_data(rng)  # a raw uint32 key (jax.random.PRNGKey)
+  episode_keys = jax.vmap(lambda t, i: jax.random.fold_in(jax.random.fold_in(rng, t), i))(
+      jnp.asarray(task_ids, jnp.int32), jnp.asarray(init_ids, jnp.int32))        # [B]
   # The batch rows whose frames the scan returns: all, the filmed ones, or none.
   rows = slice(None) if return_frames else (None if film is None else np.asarray(film, np.int32))
   if isinstance(rows, np.ndarray) and (rows.ndim != 1 or not np.all((0 <= rows) & (rows < B))):
     raise ValueError(f"film must be batch indices in [0, {B}); got {np.asarray(film).tolist()}")
 
   def body(carry, t):
-    state, rng, buf, failures = carry
-    rng, key = jax.random.split(rng)
+    state, buf, failures = carry
 
     def plan(_):
-      out = policy_fn(state.obs, key)
+      out = policy_fn(state.obs, jax.vmap(jax.random.fold_in, (0, None))(episode_keys, t))
       a, decoded = out if isinstance(out, tuple) else (out, jnp.ones((B,), bool))
       if a.shape != (B, chunk, ACTION_DIM):
         raise ValueError(f"policy_fn must return [B, chunk, 7] = ({B}, {chunk}, 7), got {a.shape}")
@@ -438,10 +446,10 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
                    lambda: None)
     new = env.step(state, buf[:, t % replan])
     frames = None if rows is None else new.obs["images"][rows]
-    return (new, rng, buf, failures), frames
+    return (new, buf, failures), frames
 
-  carry0 = (state, rng, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
-  (state, _, _, failures), frames = jax.lax.scan(body, carry0, jnp.arange(max_steps))
+  carry0 = (state, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
+  (state, _, failures), frames = jax.lax.scan(body, carry0, jnp.arange(max_steps))
   out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
   if rows is not None:
     out["frames"] = frames

@@ -12,8 +12,8 @@ e.g. one per open connection, are queued: no one else can come), pads the batch 
 smallest bucket that holds it by repeating its last row, and runs the
 executable of that bucket.
 
-Results do not depend on batch mates: the jitted function is `jax.vmap` of a
-batch-of-one `Policy` inference, and every row gets its own PRNG key
+Results do not depend on batch mates: the jitted function is `Policy.act_per_row`
+(a `jax.vmap` of batch-of-one inference), and every row gets its own PRNG key
 `jax.random.key(seed)`, so row i is computed exactly as
 `Policy.infer(obs_i[None], rng=jax.random.key(seed_i))` would compute it.
 """
@@ -87,7 +87,7 @@ class Batcher:
     c = policy.config
     self.state_dim = c.proprio_dim or 1
     self.action_shape = (c.horizon, c.action_dim)
-    self._fn = jax.jit(jax.vmap(self._row, in_axes=(None, 0, 0, 0, 0, 0)))
+    self._fn = jax.jit(self._batch)
     # {bucket: compiled executable}; may be shared with another Batcher of the same policy and image shape.
     self._compiled: Dict[int, object] = {} if executables is None else executables
     self._queue: collections.deque = collections.deque()
@@ -101,12 +101,11 @@ class Batcher:
                   "batch_sizes": collections.Counter()}
 
   # ------------------------------------------------------------- compute
-  def _row(self, params, images, state, prompt_ids, prompt_valid, seed):
-    """One row: images [V, H, W, 3], state [P], ids/valid [Tp], seed [] uint32 -> actions [H, D]."""
+  def _batch(self, params, images, state, prompt_ids, prompt_valid, seeds):
+    """images [B, V, H, W, 3], state [B, P], ids/valid [B, Tp], seeds [B] uint32 -> actions [B, H, D]."""
     p = self.policy
-    proprio = state[None] if p.config.proprio_dim else None
-    inputs = p.model_inputs(images[None], proprio, prompt_ids[None], prompt_valid[None])
-    return p.act(params, inputs, jax.random.key(seed))[0][0]
+    inputs = p.model_inputs(images, state if p.config.proprio_dim else None, prompt_ids, prompt_valid)
+    return p.act_per_row(params, inputs, jax.vmap(jax.random.key)(seeds))[0]
 
   def _shapes(self, b: int):
     c = self.policy.config
