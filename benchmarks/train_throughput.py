@@ -24,7 +24,8 @@ Model FLOPs per step (`ddvla_jax.flops.llama_forward_flops` / `vit_forward_flops
   i.e. 6 N tokens + 12 layers seq^2 width per sample for every transformer; only matmuls,
   masked attention counted in full, rematerialization not counted.
 MFU = model FLOPs per step / (step time x peak FLOP/s per device x devices). The XLA count
-(`compiled.cost_analysis()['flops']`, per device, includes remat recompute and elementwise work)
+(`flops.lowered_flops`: the lowered program's `cost_analysis()['flops']` / devices, includes remat
+recompute and elementwise work; the compiled program's count misses cuBLAS matmuls on GPUs)
 is reported beside it as a cross-check (`xla_over_model`).
 
   python benchmarks/train_throughput.py --out benchmarks/results/train_throughput_h100.json \\
@@ -128,9 +129,11 @@ def run_one(name: str, per_device_batch: int, args, mesh, peak) -> dict:
   host = random_batch(cfg, batch, args.seed)
   data = sharding.shard_batch(host, mesh)
   rng = jax.random.key(args.seed)
-  exe = step.lower(state, data, rng).compile(bench.smoke_compiler_options(args.tiny))
+  lowered = step.lower(state, data, rng)
+  exe = lowered.compile(bench.smoke_compiler_options(args.tiny))
   bench.log(f"{name}: compiled")
-  xla_flops = flops_lib.compiled_flops(exe)
+  # The lowered program's count: the compiled one leaves out the GPU's library matmuls (flops.py).
+  xla_flops = flops_lib.lowered_flops(lowered, n_dev)
   mem = bench.compiled_memory(exe)
   losses = []
 

@@ -1,7 +1,7 @@
-"""Model FLOPs: analytic counts for Llama / ViT / VLA passes, and XLA's count of a compiled program.
+"""Model FLOPs: analytic counts for Llama / ViT / VLA passes, and XLA's count of a program.
 
 Used by the benchmarks' MFU and roofline numbers and by the tests that check
-the formulas against `compiled_flops`.
+the formulas against XLA's counts (`lowered_flops`, `compiled_flops`).
 """
 from __future__ import annotations
 
@@ -9,18 +9,37 @@ import math
 from typing import Any, Optional
 
 
-def compiled_flops(compiled: Any) -> Optional[float]:
-  """XLA's FLOP count of a compiled executable (per device for SPMD programs), or None."""
-  try:
-    cost = compiled.cost_analysis()
-  except Exception:  # noqa: BLE001  (not every backend implements it)
-    return None
+def _flops(cost: Any) -> Optional[float]:
   if isinstance(cost, (list, tuple)):
     cost = cost[0] if cost else None
   if not cost or "flops" not in cost:
     return None
   flops = float(cost["flops"])
   return flops if flops > 0 and math.isfinite(flops) else None
+
+
+def compiled_flops(compiled: Any) -> Optional[float]:
+  """XLA's FLOP count of a compiled executable (per device for SPMD programs), or None.
+
+  On GPUs it misses most of the work: for train steps of `small` and the 1B config on an H200
+  (2026-12-15) it was 0.06-0.08x the model FLOPs, as if the cuBLAS / cuDNN calls that matmuls
+  and attention become were not costed. `lowered_flops` cross-checks FLOP formulas on every
+  backend."""
+  try:
+    return _flops(compiled.cost_analysis())
+  except Exception:  # noqa: BLE001  (not every backend implements it)
+    return None
+
+
+def lowered_flops(lowered: Any, devices: int = 1) -> Optional[float]:
+  """XLA's FLOP count of a lowered program before compiler optimization, per device (the global
+  count / `devices`), or None. Every dot is still an HLO op here, on any backend; remat recompute
+  is counted (it is explicit in the lowered program)."""
+  try:
+    flops = _flops(lowered.cost_analysis())
+  except Exception:  # noqa: BLE001
+    return None
+  return None if flops is None else flops / max(int(devices), 1)
 
 
 # # Model FLOPs count only matrix multiplies, 2 FLOPs per multiply-add:

@@ -194,11 +194,15 @@ def test_llama_flops_match_xla_count():
   mask = jnp.ones((1, s, s), bool)
   params = jax.eval_shape(lambda: model.init(jax.random.key(0), ids, positions=pos, attn_mask=mask))
   fwd = jax.jit(lambda p, x: model.apply(p, x, positions=pos, attn_mask=mask, return_logits=False)[0])
-  xla = flops.compiled_flops(fwd.lower(params, ids).compile())
+  lowered = fwd.lower(params, ids)
+  xla = flops.compiled_flops(lowered.compile())
   if xla is None:
     pytest.skip("backend has no cost analysis")
   analytic = flops.llama_forward_flops(cfg, b, s)
   assert 1.0 <= xla / analytic < 1.15, (xla, analytic)
+  # The count train_throughput's MFU cross-check uses (before optimization; per device).
+  assert 1.0 <= flops.lowered_flops(lowered) / analytic < 1.15
+  assert flops.lowered_flops(lowered, devices=4) == pytest.approx(flops.lowered_flops(lowered) / 4)
 
 
 @pytest.mark.parametrize("head", ["tokens", "flow"])
