@@ -9,7 +9,12 @@ import math
 from typing import Any, Optional
 
 
-def _flops(cost: Any) -> Optional[float]:
+def _flops(program: Any) -> Optional[float]:
+  """`program.cost_analysis()['flops']` of a lowered or compiled program, or None."""
+  try:
+    cost = program.cost_analysis()
+  except Exception:  # noqa: BLE001  (not every backend implements it)
+    return None
   if isinstance(cost, (list, tuple)):
     cost = cost[0] if cost else None
   if not cost or "flops" not in cost:
@@ -25,20 +30,14 @@ def compiled_flops(compiled: Any) -> Optional[float]:
   (2026-12-15) it was 0.06-0.08x the model FLOPs, as if the cuBLAS / cuDNN calls that matmuls
   and attention become were not costed. `lowered_flops` cross-checks FLOP formulas on every
   backend."""
-  try:
-    return _flops(compiled.cost_analysis())
-  except Exception:  # noqa: BLE001  (not every backend implements it)
-    return None
+  return _flops(compiled)
 
 
 def lowered_flops(lowered: Any, devices: int = 1) -> Optional[float]:
   """XLA's FLOP count of a lowered program before compiler optimization, per device (the global
   count / `devices`), or None. Every dot is still an HLO op here, on any backend; remat recompute
   is counted (it is explicit in the lowered program)."""
-  try:
-    flops = _flops(lowered.cost_analysis())
-  except Exception:  # noqa: BLE001
-    return None
+  flops = _flops(lowered)
   return None if flops is None else flops / max(int(devices), 1)
 
 
