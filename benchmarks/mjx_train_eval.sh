@@ -39,12 +39,14 @@ if [ "${EVAL:-1}" != 0 ]; then
 fi
 t2=$(date +%s)
 cp "$WD/metrics.jsonl" "$OUT/train_metrics.jsonl"
-python3 - "$OUT" "$WD" "$t0" "$t1" "$t2" <<'PY'
+python3 - "$OUT" "$WD" "$t0" "$t1" "$t2" "$CONFIG $SUITE" <<'PY'
 import json, sys
+import jax
 from ddvla_jax import figures
-out, wd, t0, t1, t2 = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:])
+out, wd, t0, t1, t2, run = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:6]), sys.argv[6]
 rows = [json.loads(l) for l in open(f"{out}/train_metrics.jsonl")]
-figures.loss_curve(rows, f"{out}/loss_curve.png")
+dev = jax.devices()[0]  # the machine that trained (this script runs where train ran)
+figures.loss_curve(rows, f"{out}/loss_curve.png", title=f"{run}, {rows[-1]['step']} steps, " + ("cpu" if dev.platform == "cpu" else f"{dev.platform}: {dev.device_kind}"))
 json.dump({"train_wall_s": t1 - t0, "eval_wall_s": t2 - t1, "final": rows[-1]}, open(f"{out}/timing.json", "w"), indent=2)
 print("train wall", t1 - t0, "s; eval wall", t2 - t1, "s; final", rows[-1])
 PY

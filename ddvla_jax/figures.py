@@ -84,8 +84,10 @@ def decoding_order_figure(trace_tokens: np.ndarray, trace_committed: np.ndarray,
   return path
 
 
-def loss_curve(metrics: Sequence[dict], path: str, keys=("loss", "masked_token_accuracy")) -> str:
-  """Line plots of logged training metrics (metrics.jsonl rows) vs step."""
+def loss_curve(metrics: Sequence[dict], path: str, keys=("loss", "masked_token_accuracy"),
+               title: str | None = None) -> str:
+  """Line plots of logged training metrics (metrics.jsonl rows) vs step; `title` (the run and
+  the card it trained on) goes above the panels."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -96,6 +98,8 @@ def loss_curve(metrics: Sequence[dict], path: str, keys=("loss", "masked_token_a
     ax.set_xlabel("step")
     ax.set_title(key)
     ax.grid(alpha=0.3)
+  if title:
+    fig.suptitle(title, fontsize=9)
   fig.tight_layout()
   fig.savefig(path, dpi=120)
   plt.close(fig)

@@ -407,29 +407,57 @@ def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
 
 def test_gpu_suite_bundles_its_files_and_carries_the_compile_cache(tmp_path):
   """The device returns at most 8 files of $OUT: the parts' files come back packed in one
-  results.tgz, and the compile cache in jaxcache.tgz, which a later job's carried
-  jaxcache_carry/jaxcache.tgz seeds (so a fresh machine skips the compiles)."""
+  results.tgz, and the compile cache in jaxcache-<card>.tgz, which a later job on the same card
+  seeds from a carried jaxcache_carry/ copy (so a fresh machine skips the compiles); another
+  card's cache is left alone, and a cache over 15 MiB comes back in 15 MiB pieces."""
   import subprocess
   import tarfile
   seed = tmp_path / "seed"
   seed.mkdir()
   (seed / "entry-abc").write_text("compiled")
-  (tmp_path / "jaxcache_carry").mkdir()
-  subprocess.run(["tar", "czf", str(tmp_path / "jaxcache_carry" / "jaxcache.tgz"), "-C", str(seed), "."], check=True)
+  carry = tmp_path / "jaxcache_carry"
+  carry.mkdir()
+  # No nvidia-smi here: the card is "nogpu". Another card's cache is not loaded.
+  subprocess.run(["tar", "czf", str(carry / "jaxcache-nvidia_h200.tgz"), "-C", str(seed), "."], check=True)
+  r, _ = _gpu_suite("train", tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert "not seeded" in r.stdout and "this card is nogpu" in r.stdout
+  (carry / "jaxcache-nvidia_h200.tgz").rename(carry / "jaxcache-nogpu.tgz")
+  (tmp_path / "calls.txt").unlink()
   r, calls = _gpu_suite("train", tmp_path)
   assert r.returncode == 0, r.stderr
-  assert "compile cache seeded: 1 entries" in r.stdout
+  assert "compile cache seeded for nogpu: 1 entries" in r.stdout
   out = tmp_path / "out"
-  assert sorted(p.name for p in out.iterdir()) == ["cache_size.txt", "jaxcache.tgz", "results.tgz"]
+  assert sorted(p.name for p in out.iterdir()) == ["cache_size.txt", "jaxcache-nogpu.tgz", "results.tgz"]
   with tarfile.open(out / "results.tgz") as t:
     assert "./train.log" in t.getnames()
-  with tarfile.open(out / "jaxcache.tgz") as t:
+  with tarfile.open(out / "jaxcache-nogpu.tgz") as t:
     assert "./entry-abc" in t.getnames()
   # Two steps and a cache that did not change between them: the cache is packed once.
   (tmp_path / "calls.txt").unlink()
   r, calls = _gpu_suite("decode_batch", tmp_path)
   assert r.returncode == 0 and len(calls) == 2, r.stderr
   assert r.stdout.count("MiB packed") == 1, r.stdout
+  # A 20 MiB cache (incompressible) comes back as two pieces, and pieces seed the next job.
+  (seed / "big").write_bytes(os.urandom(20 << 20))
+  for old in carry.iterdir():
+    old.unlink()
+  subprocess.run(["tar", "czf", str(carry / "jaxcache-nogpu.tgz"), "-C", str(seed), "."], check=True)
+  r, _ = _gpu_suite("train", tmp_path)
+  assert r.returncode == 0, r.stderr
+  pieces = sorted(p.name for p in out.iterdir() if p.name.startswith("jaxcache"))
+  assert pieces == ["jaxcache-nogpu.tgz.part00", "jaxcache-nogpu.tgz.part01"], pieces
+  assert all((out / p).stat().st_size <= 15 << 20 for p in pieces)
+  for old in carry.iterdir():
+    old.unlink()
+  for p in pieces:
+    (carry / p).write_bytes((out / p).read_bytes())
+  jc = tmp_path / "jaxcache"
+  for f in jc.iterdir():
+    f.unlink()
+  r, _ = _gpu_suite("train", tmp_path)
+  assert r.returncode == 0 and "compile cache seeded for nogpu: 2 entries" in r.stdout, r.stdout
+  assert (jc / "big").stat().st_size == 20 << 20
 
 
 def test_scripts_use_the_installed_library_not_sys_path():
