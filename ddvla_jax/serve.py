@@ -79,7 +79,14 @@ async def serve_until_signal(server, on_ready: Optional[Callable[[], None]] = No
   """
   loop = asyncio.get_running_loop()
 
+  signalled = []
+
   def on_signal(sig):
+    # GNU `timeout` (and many process managers) signal the process and then its group, so the
+    # same SIGTERM can arrive twice: a drain already asked for is left to finish, unannounced.
+    if signalled:
+      return
+    signalled.append(sig)
     print(f"{signal.Signals(sig).name}: draining {server.batcher.pending()} queued request(s), "
           "refusing new ones", flush=True)
     server.request_stop()

@@ -307,8 +307,10 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, workdir):
 
 
 # ------------------------------------------------------------------ SIGTERM
-def test_sigterm_drains_in_flight_requests_then_returns(server, policy):
-  """SIGTERM to this process while 3 requests wait in the queue: all 3 are answered, then the server stops."""
+def test_sigterm_drains_in_flight_requests_then_returns(server, policy, capsys):
+  """SIGTERM to this process while 3 requests wait in the queue: all 3 are answered, then the server
+  stops. The signal comes twice, as GNU `timeout` sends it (to the process, then its group): one
+  drain, announced once."""
   from ddvla_jax import serve
   # A 60 s batching wait and a 4th, idle client hold the 3 requests in the queue until SIGTERM flushes them.
   srv = PolicyServer(policy, port=0, buckets=(4,), max_wait_ms=60000, executables=server.batcher.executables)
@@ -324,6 +326,8 @@ def test_sigterm_drains_in_flight_requests_then_returns(server, policy):
         t.start()
       _wait_for(lambda: srv.batcher.pending() == 3, "3 queued requests")
       os.kill(os.getpid(), signal.SIGTERM)
+      _wait_for(lambda: srv.draining, "the drain to start")
+      os.kill(os.getpid(), signal.SIGTERM)  # the second one, while draining
       for t in ts:
         t.join(60)
       try:  # the idle client: refused, or already closed, depending on how far the drain got
@@ -349,6 +353,8 @@ def test_sigterm_drains_in_flight_requests_then_returns(server, policy):
   assert srv.stats()["replies"] == 3 and srv.stats()["in_flight"] == 0
   with pytest.raises(ConnectionRefusedError):
     Client("127.0.0.1", srv.port)
+  printed = capsys.readouterr().out
+  assert printed.count("SIGTERM: draining") == 1, printed
 
 
 def test_during_the_drain_queued_requests_are_answered_and_new_ones_refused(server, policy):
