@@ -48,7 +48,8 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
 mkdir -p "$JAX_COMPILATION_CACHE_DIR"
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | tr 'A-Z' 'a-z' | tr -cs 'a-z0-9' '_' | sed 's/_*$//')
 CARD=${CARD:-nogpu}
-seed=$(ls jaxcache_carry/jaxcache-"$CARD".tgz jaxcache_carry/jaxcache-"$CARD".tgz.part* 2>/dev/null)
+# One whole file, else its pieces in order (never both: pieces of another job would corrupt it).
+seed=$(ls jaxcache_carry/jaxcache-"$CARD".tgz 2>/dev/null || ls jaxcache_carry/jaxcache-"$CARD".tgz.part* 2>/dev/null)
 if [ -n "$seed" ]; then
   # shellcheck disable=SC2086
   cat $seed | tar xz -C "$JAX_COMPILATION_CACHE_DIR" && \
