@@ -318,19 +318,23 @@ class Policy:
     out += (info,) if return_info else ()
     return out if len(out) > 1 else out[0]
 
-  def policy_fn(self, instructions: Sequence[str], params=None,
-                with_status: bool = False) -> Callable[[Dict[str, Array], Array], Any]:
+  def policy_fn(self, instructions: Optional[Sequence[str]] = None, params=None,
+                with_status: bool = False, prompt=None) -> Callable[[Dict[str, Array], Array], Any]:
     """A pure `(obs {"images", "proprio"}, rng) -> actions [B, H, 7]` for jitted rollouts
     (`with_status`: `(actions, decoded [B] bool)`, see `act`; envs.rollout counts the failures).
     `rng` is one key for the batch, or a key array [B] (what envs.rollout passes): then each
     row decodes with its own key (`act_per_row`).
 
-    Instructions (strings cannot enter jit) are tokenized once here. Inside a jitted
-    rollout pass the params in as `params` (the jitted function's argument): closed-over
-    params (the default, `self.params`) become constants of the executable, which
-    embeds every weight in it and makes the compile slow and tied to one checkpoint.
+    The instructions come as strings (tokenized here, once: strings cannot enter jit) or as
+    `prompt=(ids [B, P] int32, valid [B, P] bool)` from `encode_instructions`. Inside a jitted
+    rollout pass both the params (`params`) and the prompt in as the jitted function's
+    arguments: closed over, the params (the default, `self.params`) embed every weight in the
+    executable (a slow compile tied to one checkpoint), and the token arrays of a
+    500-episode eval become constants that XLA spends its compile folding over.
     """
-    ids, valid = self.encode_instructions(instructions)
+    if (instructions is None) == (prompt is None):
+      raise ValueError("policy_fn takes the instructions or prompt=(ids, valid), exactly one of them")
+    ids, valid = self.encode_instructions(instructions) if prompt is None else prompt
     ids, valid = jnp.asarray(ids), jnp.asarray(valid)
     params = self.params if params is None else params
 

@@ -1,4 +1,5 @@
 """Policy API: every decoder end to end on a tiny random policy, input validation, checkpoints."""
+import re
 import jax
 import numpy as np
 import pytest
@@ -166,3 +167,26 @@ def test_rollout_gives_an_episode_the_same_noise_in_any_batch(policy):
   np.testing.assert_allclose(run([1], [1])[0], many[2], atol=1e-5)
   np.testing.assert_allclose(run([1, 0], [1, 0]), many[[2, 0]], atol=1e-5)
   assert not np.allclose(many[1], many[2])  # same task, other init: other noise
+
+
+def test_policy_fn_takes_the_prompt_as_an_argument_so_rollouts_do_not_embed_it(policy):
+  """`prompt=(ids, valid)` (the jitted rollout's arguments) gives the same actions as the
+  instruction strings, without the token arrays as constants of the executable (a 500-episode
+  eval embedded [500, P] ids and mask and XLA spent its compile constant-folding over them)."""
+  obs = _obs(b=2, size=policy.image_size)
+  obs = {"images": jax.numpy.asarray(obs["images"]), "proprio": jax.numpy.asarray(obs["proprio"])}
+  instr = [INSTR[0], INSTR[-1]]
+  ids, valid = policy.encode_instructions(instr)
+  P = ids.shape[1]
+  keys = jax.random.split(jax.random.key(3), 2)
+  by_arg = jax.jit(lambda p, pr, o, r: policy.policy_fn(prompt=pr, params=p)(o, r))
+  by_text = jax.jit(lambda p, o, r: policy.policy_fn(instr, params=p)(o, r))
+  const = re.compile(rf"dense<[^>]*>\s*:\s*tensor<2x{P}xi(32|1)>")
+  assert const.search(by_text.lower(policy.params, obs, keys).as_text())  # what the old eval did
+  assert not const.search(by_arg.lower(policy.params, (ids, valid), obs, keys).as_text())
+  np.testing.assert_array_equal(np.asarray(by_arg(policy.params, (ids, valid), obs, keys)),
+                                np.asarray(by_text(policy.params, obs, keys)))
+  with pytest.raises(ValueError, match="instructions or prompt"):
+    policy.policy_fn(instr, prompt=(ids, valid))
+  with pytest.raises(ValueError, match="instructions or prompt"):
+    policy.policy_fn()

@@ -92,6 +92,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   if video and out_dir:
     n = min(videos_per_task, episodes_per_task)
     film = tuple(int(i) for t in task_list for i in np.where(tids == t)[0][:n]) or None
+  prompt = tuple(jnp.asarray(x) for x in policy.encode_instructions(instructions))   # ids, valid [N, P]
   # One compiled rollout per (policy, env, episode set): repeated evaluations
   # (seeds, determinism checks) reuse it.
   cache = policy.__dict__.setdefault("_rollout_cache", {})
@@ -107,18 +108,18 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
         holder["bar"].update(int(t) - holder["bar"].n)
         holder["bar"].set_postfix_str(f"{int(done)}/{len(tids)} done, {int(succeeded)} succeeded", refresh=False)
 
-    # The params are an argument, not a closed-over constant (see Policy.policy_fn).
-    run = jax.jit(lambda p, r, t, i: envs.rollout(env, policy.policy_fn(instructions, params=p, with_status=True),
-                                                 r, t, i, chunk=policy.horizon, replan=replan,
-                                                 max_steps=max_steps, film=film, progress=report))
-    cache[key] = (run.lower(policy.params, rng, tids_d, iids_d).compile(), holder)
+    # The params and the prompt tokens are arguments, not closed-over constants (see Policy.policy_fn).
+    run = jax.jit(lambda p, pr, r, t, i: envs.rollout(env, policy.policy_fn(prompt=pr, params=p, with_status=True),
+                                                     r, t, i, chunk=policy.horizon, replan=replan,
+                                                     max_steps=max_steps, film=film, progress=report))
+    cache[key] = (run.lower(policy.params, prompt, rng, tids_d, iids_d).compile(), holder)
   compiled, holder = cache[key]
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
   from tqdm import tqdm
   with tqdm(total=steps, desc=f"eval {suite}", unit="step", disable=not progress or jax.process_index() != 0,
             mininterval=2.0) as holder["bar"]:
-    out = compiled(policy.params, rng, tids_d, iids_d)
+    out = compiled(policy.params, prompt, rng, tids_d, iids_d)
     success = np.asarray(jax.device_get(out["success"]))                               # [N] bool
     holder["bar"].update(steps - holder["bar"].n)
   holder["bar"] = None
