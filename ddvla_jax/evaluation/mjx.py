@@ -92,7 +92,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   if video and out_dir:
     n = min(videos_per_task, episodes_per_task)
     film = tuple(int(i) for t in task_list for i in np.where(tids == t)[0][:n]) or None
-  prompt = tuple(jnp.asarray(x) for x in policy.encode_instructions(instructions))   # ids, valid [N, P]
+  prompt = policy.encode_instructions(instructions)                                    # ids, valid [N, P]
   # One compiled rollout per (policy, env, episode set): repeated evaluations
   # (seeds, determinism checks) reuse it.
   cache = policy.__dict__.setdefault("_rollout_cache", {})
