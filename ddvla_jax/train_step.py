@@ -35,6 +35,7 @@ from typing import Any, Callable, Dict, Optional, Tuple
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from ddvla_jax import masking
@@ -170,15 +171,35 @@ def init_sharded_params(model_config, rng: jax.Array, param_shardings):
   return compile_run_once(init, rng)(rng)
 
 
+# An accelerator compiles the random init as kernels per parameter leaf and Adam's zero moments
+# likewise: `small` (407 leaves) spent 73-80 s compiling its train state on an H100 / H200 before
+# the first step, against ~20 s for the same programs on the host CPU. So a state that fits host
+# memory comfortably is built on the host and copied to its shardings once; a bigger one (7B) is
+# made in place on the devices, never whole on one host.
+HOST_INIT_MAX_BYTES = 8 << 30
+
+
+def init_on_host(abstract_params) -> bool:
+  """Whether `create_train_state` builds the state on the host CPU: an accelerator backend, one
+  process, and params plus two Adam moments within `HOST_INIT_MAX_BYTES`."""
+  if jax.default_backend() == "cpu" or jax.process_count() > 1:
+    return False
+  nbytes = sum(x.size * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(abstract_params))
+  return 3 * nbytes <= HOST_INIT_MAX_BYTES
+
+
 def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Array, *,
                        init_params: Optional[Callable[[Any, Any], Any]] = None,
-                       trainable: Optional[Callable[[Any], Any]] = None) -> Tuple["TrainState", "TrainState"]:
+                       trainable: Optional[Callable[[Any], Any]] = None,
+                       host: Optional[bool] = None) -> Tuple["TrainState", "TrainState"]:
   """(state, state shardings) of a VLA on `mesh`, the one builder of training state
   (train.py, benchmarks/train_throughput.py, tests).
 
   eval_shape of the init -> param shardings from the logical-axis rules -> params
   made straight into them (no full host or single-device copy) -> optimizer state
-  jitted into `optimizer_shardings`; the step counter is replicated.
+  jitted into `optimizer_shardings`; the step counter is replicated. With `host` (default
+  `init_on_host`) the flax init and the optimizer init run on the host CPU instead and their
+  results are copied onto the same shardings: the same values, far less compiling on a GPU.
 
   Args:
     model_config: `VLAConfig`.
@@ -186,20 +207,35 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
       flax init (a pretrained-weights loader; random values for timing); its result is
       placed on the shardings.
     trainable: optional `params -> bool pytree` (False leaves are frozen).
+    host: build the state on the host CPU (None: `init_on_host`).
   """
   import flax.linen as nn
   from ddvla_jax import sharding
   from ddvla_jax.models import vla as vla_lib
   boxed = jax.eval_shape(lambda r: vla_lib.init_params(model_config, r), rng)
   param_sh = sharding.param_shardings(boxed, mesh)
-  if init_params is None:
-    params = init_sharded_params(model_config, rng, param_sh)
-  else:
-    params = jax.device_put(init_params(nn.unbox(boxed), param_sh), param_sh)
-  tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
+  host = init_on_host(nn.unbox(boxed)) if host is None else host
   rep = sharding.replicated(mesh)
-  opt_sh = optimizer_shardings(tx, params, param_sh, rep)
-  opt_state = compile_run_once(jax.jit(tx.init, out_shardings=opt_sh), params)(params)
+  if host:
+    cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+    host_rng = jax.device_put(rng, cpu)
+    if init_params is None:
+      init = jax.jit(lambda r: nn.unbox(vla_lib.init_params(model_config, r)), out_shardings=cpu)
+      params = compile_run_once(init, host_rng)(host_rng)
+    else:
+      params = jax.device_put(init_params(nn.unbox(boxed), param_sh), cpu)
+    tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
+    opt_sh = optimizer_shardings(tx, params, param_sh, rep)
+    opt_state = compile_run_once(jax.jit(tx.init, out_shardings=cpu), params)(params)
+    params, opt_state = jax.device_put((params, opt_state), (param_sh, opt_sh))
+  else:
+    if init_params is None:
+      params = init_sharded_params(model_config, rng, param_sh)
+    else:
+      params = jax.device_put(init_params(nn.unbox(boxed), param_sh), param_sh)
+    tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
+    opt_sh = optimizer_shardings(tx, params, param_sh, rep)
+    opt_state = compile_run_once(jax.jit(tx.init, out_shardings=opt_sh), params)(params)
   state = TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state, tx=tx)
   return state, TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx)
 

@@ -125,3 +125,27 @@ def test_run_once_compile_falls_back_where_the_options_are_unknown(monkeypatch):
   monkeypatch.setattr(ts, "RUN_ONCE_COMPILER_OPTIONS", {"no_such_option_on_any_backend": True})
   f = ts.compile_run_once(jax.jit(lambda x: x * 2), jnp.ones(3))
   np.testing.assert_array_equal(np.asarray(f(jnp.ones(3))), [2.0, 2.0, 2.0])
+
+
+def test_a_state_built_on_the_host_equals_the_one_built_on_the_devices(mesh):
+  """`host=True` (the default on a GPU for states that fit host memory: its init compiles in a
+  fraction of the time) makes the same params and optimizer state, on the same shardings."""
+  on_dev, sh = ts.create_train_state(TINY, ts.OptimizerConfig(), mesh, jax.random.key(3), host=False)
+  on_host, host_sh = ts.create_train_state(TINY, ts.OptimizerConfig(), mesh, jax.random.key(3), host=True)
+  assert jax.tree_util.tree_structure(on_host.opt_state) == jax.tree_util.tree_structure(on_dev.opt_state)
+  for part in ("params", "opt_state"):
+    a_leaves, b_leaves = jax.tree_util.tree_leaves(getattr(on_host, part)), jax.tree_util.tree_leaves(getattr(on_dev, part))
+    assert [x.sharding for x in a_leaves] == jax.tree_util.tree_leaves(getattr(sh, part))
+    assert jax.tree_util.tree_leaves(getattr(host_sh, part)) == jax.tree_util.tree_leaves(getattr(sh, part))
+    for a, b in zip(a_leaves, b_leaves):
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+  assert all(_on_mesh(on_host.params, mesh)) and all(_on_mesh(on_host.opt_state, mesh))
+
+
+def test_only_accelerator_states_within_the_host_budget_are_built_on_the_host(monkeypatch):
+  abstract = {"w": jax.ShapeDtypeStruct((1024, 1024), np.float32)}   # 4 MiB, x3 with Adam
+  assert not ts.init_on_host(abstract)                                # the CPU backend: nothing to gain
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+  assert ts.init_on_host(abstract)
+  monkeypatch.setattr(ts, "HOST_INIT_MAX_BYTES", 3 * 4 * 1024 * 1024 - 1)
+  assert not ts.init_on_host(abstract)
