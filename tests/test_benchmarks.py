@@ -175,6 +175,17 @@ def test_train_throughput_tiny_report(tmp_path):
   assert "MFU" in md.read_text()
 
 
+def test_init_time_times_both_builds_of_the_train_state(tmp_path):
+  """benchmarks/init_time.py: one row per mode, each from its own process, written as it goes."""
+  out = tmp_path / "init.json"
+  rows = _script("init_time").main(["--preset", "tiny", "--modes", "host,device", "--out", str(out)])
+  assert [r["mode"] for r in rows] == ["host", "device"] and json.loads(out.read_text()) == rows
+  for r in rows:
+    assert _positive(r["seconds"]) and r["param_leaves"] > 100 and r["params"] > 100_000
+  with pytest.raises(SystemExit, match="unknown mode"):
+    _script("init_time").main(["--preset", "tiny", "--modes", "cpu"])
+
+
 def test_train_throughput_rejects_unknown_config():
   with pytest.raises(SystemExit):
     train_throughput.parse_args(["--configs", "3b"])
