@@ -48,7 +48,9 @@ def main(argv=None) -> list:
   if args.one:
     print(json.dumps(measure(args.preset, args.one == "host")), flush=True)
     return []
-  rows = []
+  from ddvla_jax import benchmarking as bench, hardware
+  report = dict(benchmark="init_time", **hardware.device_info(), preset=args.preset, rows=[])
+  rows = report["rows"]
   for mode in args.modes.split(","):
     if mode not in ("host", "device"):
       raise SystemExit(f"error: unknown mode {mode!r}; use host and/or device")
@@ -58,9 +60,7 @@ def main(argv=None) -> list:
       raise SystemExit(f"error: the {mode} build failed:\n{out.stderr[-2000:]}")
     rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     print(json.dumps(rows[-1]), flush=True)
-    if args.out:  # after every row: a run cut short keeps what it measured
-      with open(args.out, "w") as f:
-        json.dump(rows, f, indent=1)
+    bench.write_report(report, args.out)  # after every row: a run cut short keeps what it measured
   return rows
 
 

@@ -179,7 +179,9 @@ def test_init_time_times_both_builds_of_the_train_state(tmp_path):
   """benchmarks/init_time.py: one row per mode, each from its own process, written as it goes."""
   out = tmp_path / "init.json"
   rows = _script("init_time").main(["--preset", "tiny", "--modes", "host,device", "--out", str(out)])
-  assert [r["mode"] for r in rows] == ["host", "device"] and json.loads(out.read_text()) == rows
+  report = json.loads(out.read_text())
+  assert [r["mode"] for r in rows] == ["host", "device"] and report["rows"] == rows
+  assert report["benchmark"] == "init_time" and "device_kind" in report and "jax_version" in report
   for r in rows:
     assert _positive(r["seconds"]) and r["param_leaves"] > 100 and r["params"] > 100_000
   with pytest.raises(SystemExit, match="unknown mode"):

@@ -240,18 +240,22 @@ def test_prompt_truncation_is_reported_and_the_queue_is_bounded(server, policy):
 
 
 def test_oversize_message_closes_with_1009_and_others_are_served(server, policy):
+  # The reply before the fault, from the same padded program: the in-process batch-of-1 reference
+  # can differ from it in a near-tied token on some CPUs (XLA's batch-4 and batch-1 programs are not
+  # bitwise equal), which is what test_round_trip_equals_policy_infer covers, not this test.
+  undisturbed = Client("127.0.0.1", server.port).infer(_obs(2))["actions"]
   with connect(f"ws://127.0.0.1:{server.port}", compression=None) as ws:
     ws.recv()
     ws.send(b"\0" * (server.max_message_bytes + 1))
     with pytest.raises(websockets.ConnectionClosedError) as e:
       ws.recv()
     assert e.value.rcvd.code == 1009 and "exceeds limit" in e.value.rcvd.reason
-  np.testing.assert_array_equal(Client("127.0.0.1", server.port).infer(_obs(2))["actions"],
-                                _reference(policy, _obs(2)))
+  np.testing.assert_array_equal(Client("127.0.0.1", server.port).infer(_obs(2))["actions"], undisturbed)
 
 
 def test_client_that_disconnects_mid_request_does_not_disturb_the_batch(server, policy):
   stays = Client("127.0.0.1", server.port)
+  undisturbed = stays.infer(_obs(2))["actions"]  # as in the oversize test: same program, before the fault
   out = {}
   server.batcher.hold()
   try:
@@ -267,7 +271,7 @@ def test_client_that_disconnects_mid_request_does_not_disturb_the_batch(server, 
   t.join(60)
   assert out["r"]["server_timing"]["batch_size"] == 2
   np.testing.assert_array_equal(out["r"]["actions"], _reference(policy, _obs(1, seed=2)))
-  np.testing.assert_array_equal(stays.infer(_obs(2))["actions"], _reference(policy, _obs(2)))
+  np.testing.assert_array_equal(stays.infer(_obs(2))["actions"], undisturbed)
 
 
 def test_health_stats_and_client_limit(policy):
