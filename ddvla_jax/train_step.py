@@ -163,8 +163,8 @@ def compile_run_once(jitted, *args):
 
 
 def init_sharded_params(model_config, rng: jax.Array, param_shardings):
-  """The flax init of a VLA jitted straight into `param_shardings` (no host or one-device copy),
-  compiled as a run-once program (`compile_run_once`)."""
+  """The flax init of a VLA jitted straight into `param_shardings` (a sharding tree, or one
+  sharding for every leaf, e.g. the host CPU's), compiled as a run-once program (`compile_run_once`)."""
   import flax.linen as nn
   from ddvla_jax.models import vla as vla_lib
   init = jax.jit(lambda r: nn.unbox(vla_lib.init_params(model_config, r)), out_shardings=param_shardings)
@@ -173,7 +173,7 @@ def init_sharded_params(model_config, rng: jax.Array, param_shardings):
 
 # An accelerator compiles the random init as kernels per parameter leaf and Adam's zero moments
 # likewise: `small` (407 leaves) spent 73-80 s compiling its train state on an H100 / H200 before
-# the first step, against ~20 s for the same programs on the host CPU. So a state that fits host
+# the first step, against ~21 s to compile the flax init on a 2-core host CPU. So a state that fits host
 # memory comfortably is built on the host and copied to its shardings once; a bigger one (7B) is
 # made in place on the devices, never whole on one host.
 HOST_INIT_MAX_BYTES = 8 << 30
@@ -216,26 +216,20 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
   param_sh = sharding.param_shardings(boxed, mesh)
   host = init_on_host(nn.unbox(boxed)) if host is None else host
   rep = sharding.replicated(mesh)
+  # Where the inits run: the host CPU (then one copy to the shardings) or the shardings themselves.
+  cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
   if host:
-    cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
-    host_rng = jax.device_put(rng, cpu)
-    if init_params is None:
-      init = jax.jit(lambda r: nn.unbox(vla_lib.init_params(model_config, r)), out_shardings=cpu)
-      params = compile_run_once(init, host_rng)(host_rng)
-    else:
-      params = jax.device_put(init_params(nn.unbox(boxed), param_sh), cpu)
-    tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
-    opt_sh = optimizer_shardings(tx, params, param_sh, rep)
-    opt_state = compile_run_once(jax.jit(tx.init, out_shardings=cpu), params)(params)
-    params, opt_state = jax.device_put((params, opt_state), (param_sh, opt_sh))
+    rng = jax.device_put(rng, cpu)
+  init_sh = cpu if host else param_sh
+  if init_params is None:
+    params = init_sharded_params(model_config, rng, init_sh)
   else:
-    if init_params is None:
-      params = init_sharded_params(model_config, rng, param_sh)
-    else:
-      params = jax.device_put(init_params(nn.unbox(boxed), param_sh), param_sh)
-    tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
-    opt_sh = optimizer_shardings(tx, params, param_sh, rep)
-    opt_state = compile_run_once(jax.jit(tx.init, out_shardings=opt_sh), params)(params)
+    params = jax.device_put(init_params(nn.unbox(boxed), param_sh), init_sh)
+  tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
+  opt_sh = optimizer_shardings(tx, params, param_sh, rep)
+  opt_state = compile_run_once(jax.jit(tx.init, out_shardings=cpu if host else opt_sh), params)(params)
+  if host:
+    params, opt_state = jax.device_put((params, opt_state), (param_sh, opt_sh))
   state = TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state, tx=tx)
   return state, TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx)
 
