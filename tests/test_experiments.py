@@ -24,6 +24,7 @@ def test_seed_summary_mean_std_and_refuses_mixed_runs():
   assert s["mean"] == pytest.approx(0.7) and s["min"] == 0.5 and s["max"] == 0.9 and s["n"] == 3
   assert s["std"] == pytest.approx((0.08 / 3) ** 0.5)
   assert format_mean_spread(s) == "70.0 ± 16.3"
+  assert format_mean_spread(seed_summary([_result(0.5)])) == "50.0 ± n/a"  # one seed: no spread, not 0.0
   with pytest.raises(ValueError, match="differ"):
     seed_summary([_result(0.5, episodes=10), _result(0.5, episodes=20)])
   with pytest.raises(ValueError):
@@ -111,7 +112,7 @@ def test_action_heads_resume_and_table(tmp_path, monkeypatch):
   assert any("--config=configs/mjx.py:tiny,ar" in c for c in trains)
   assert all("--config.train.steps=5" in c and "--config.seed=0" in c for c in trains)
   table = open(os.path.join(out, "heads.md")).read()
-  assert "| flow | 80.0 ± 0.0 (n=1, 10 ep) | 60.0 ± 0.0 (n=1, 10 ep) | 70.0 ± 0.0 (n=1) |" in table
-  assert "| ar | 40.0 ± 0.0 (n=1, 10 ep) | 60.0 ± 0.0 (n=1, 10 ep) | 50.0 ± 0.0 (n=1) | 50.0-50.0 | 81.2 |" in table
+  assert "| flow | 80.0 ± n/a (n=1, 10 ep) | 60.0 ± n/a (n=1, 10 ep) | 70.0 ± n/a (n=1) |" in table
+  assert "| ar | 40.0 ± n/a (n=1, 10 ep) | 60.0 ± n/a (n=1, 10 ep) | 50.0 ± n/a (n=1) | 50.0-50.0 | 81.2 |" in table
   with pytest.raises(SystemExit):
     heads.main([f"--out={out}", "--heads=nope"])

@@ -49,5 +49,11 @@ def spread(rates) -> Dict[str, Any]:
 
 
 def format_mean_spread(summary: Dict[str, Any]) -> str:
-  """'87.3 ± 2.1' (percent) from `seed_summary`."""
+  """'87.3 ± 2.1' (percent) from `seed_summary`; '87.3 ± n/a' for one seed.
+
+  One seed has no spread to show: '± 0.0' would read as a measured zero spread and make a
+  one-seed row look more certain than a three-seed one.
+  """
+  if summary["n"] < 2:
+    return f"{100 * summary['mean']:.1f} ± n/a"
   return f"{100 * summary['mean']:.1f} ± {100 * summary['std']:.1f}"
