@@ -217,7 +217,7 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
   host = init_on_host(nn.unbox(boxed)) if host is None else host
   rep = sharding.replicated(mesh)
   # Where the inits run: the host CPU (then one copy to the shardings) or the shardings themselves.
-  cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+  cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0]) if host else None
   if host:
     rng = jax.device_put(rng, cpu)
   init_sh = cpu if host else param_sh
