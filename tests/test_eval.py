@@ -71,10 +71,13 @@ def test_eval_reruns_give_the_same_results(workdir, tmp_path, env_vars):
 def test_decoder_flags_reach_the_results_and_the_figure(workdir, tmp_path, env_vars):
   out = tmp_path / "r"
   run_module("ddvla_jax.eval", f"--workdir={workdir}", "--suite=goal", "--tasks=1", "--episodes_per_task=1",
-             "--max_steps=4", "--steps=2", "--noremask", "--ranking=random", f"--out={out}", env=env_vars)
-  r = json.loads((out / "results.json").read_text())
+             "--max_steps=4", "--steps=2", "--noremask", "--ranking=random", f"--out={out}/seed0.json",
+             env=env_vars)
+  r = json.loads((out / "seed0.json").read_text())
   assert r["decoder"]["steps"] == 2 and r["decoder"]["remask"] is False and r["decoder"]["ranking"] == "random"
-  assert (out / "decoding_order.png").stat().st_size > 1000
+  # --out=FILE.json: the figure goes to FILE's own folder, so seeds written side by side keep theirs
+  assert (out / "seed0" / "decoding_order.png").stat().st_size > 1000
+  assert not (out / "decoding_order.png").exists()
 
 
 @pytest.mark.slow

@@ -55,6 +55,16 @@ def test_results_are_validated_on_write(tmp_path):
     results_lib.read_results(str(tmp_path / "junk.json"))
 
 
+def test_each_results_file_gets_its_own_artifact_folder(tmp_path):
+  from ddvla_jax.evaluation import flags as eval_flags
+  d = str(tmp_path)
+  assert eval_flags.output_paths(d) == (d, os.path.join(d, "results.json"))
+  # seed0.json and seed1.json side by side (experiments/decode_ablations.py) must not share a figure
+  a, b = (eval_flags.output_paths(os.path.join(d, f"seed{i}.json")) for i in (0, 1))
+  assert a == (os.path.join(d, "seed0"), os.path.join(d, "seed0.json"))
+  assert a[0] != b[0]
+
+
 def test_one_table_for_both_benchmarks():
   r = _run()
   text = format_table(r)

@@ -84,9 +84,11 @@ def decode_overrides() -> Dict[str, Any]:
 
 def output_paths(out: str, name: str = "results.json") -> Tuple[str, str]:
   """--out -> (directory for videos and figures, results file): DIR -> (DIR, DIR/results.json);
-  FILE.json -> (its directory, FILE.json)."""
+  DIR/NAME.json -> (DIR/NAME, DIR/NAME.json). A results file gets a folder of its own beside it, so
+  runs that write results files side by side (the seeds of an ablation) keep their own figures and
+  videos instead of overwriting one another's."""
   if out.endswith(".json"):
-    return os.path.dirname(os.path.abspath(out)), out
+    return os.path.abspath(out)[:-len(".json")], out
   return out, os.path.join(out, name)
 
 

@@ -141,8 +141,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
             "compile_time_s": compile_s, "date": datetime.date.today().isoformat()}
   if decode_stats:
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
-  if out_dir:
-    os.makedirs(out_dir, exist_ok=True)
+  if out_dir:  # the folder is made only for what is written into it (videos, figure)
     if film:
       _write_videos(np.asarray(jax.device_get(out["frames"])), film, success,
                     np.asarray(jax.device_get(out["steps"])), instructions, tids, iids, out_dir)
@@ -157,6 +156,7 @@ def _write_videos(frames, film, success, steps, instructions, tids, iids, out_di
   import json
   from ddvla_jax.envs import video as video_lib
   rows = []
+  os.makedirs(out_dir, exist_ok=True)
   for j, i in enumerate(film):
     label = f"{instructions[i]} | {'success' if success[i] else 'failure'}"
     n = int(np.clip(steps[i], 1, frames.shape[0]))  # a finished episode's later frames are frozen copies
@@ -196,6 +196,7 @@ def _write_figure(env, policy, tids, iids, instructions, token_freq, out_dir, se
   _, _, trace = policy.infer(obs, jax.random.key(seed), return_trace=True)
   if trace is None:  # AR decoding has no refinement steps to show
     return
+  os.makedirs(out_dir, exist_ok=True)
   figures.decoding_order_figure(np.asarray(trace["tokens"]), np.asarray(trace["committed"]),
                                 np.asarray(token_freq), policy.horizon, os.path.join(out_dir, "decoding_order.png"),
                                 titles=obs["instruction"])
