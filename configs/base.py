@@ -31,8 +31,8 @@ _PRESETS = {
              "optim.learning_rate": 3e-3, "optim.warmup_steps": 10, "optim.b2": 0.99,
              "train.steps": 60, "train.batch_size": 16, "train.log_every": 10, "train.save_every": 20},
     # the laptop recipe: 2 CPU cores, ~70 min end to end with cached demos (docs/laptop.md); two cores, so the
-    # host pipeline runs in the train loop (num_workers 0); no augmentation (no per-step difference
-    # measured at 2400 steps; 5000 steps are ~6 passes over the demos, overfitting not yet checked)
+    # host pipeline runs in the train loop (num_workers 0); no augmentation (at 5000 steps it tied the
+    # recipe, 52.6% vs 50.5 +- 3.2, for ~20% less throughput: the model underfits, docs/laptop.md)
     "mini": {"data.render_size": 64, "data.num_workers": 0, "data.augment": False, "optim.learning_rate": 3e-3,
              "optim.warmup_steps": 100, "optim.b2": 0.99, "train.steps": 5000,
              "train.batch_size": 32, "train.log_every": 50, "train.save_every": 500},
