@@ -37,7 +37,8 @@ MAX_STEPS = flags.DEFINE_integer("max_steps", None, "Override the suite's episod
 REPLAN = flags.DEFINE_integer("replan", None, "Query the policy every N env steps, executing N actions of each "
                               "chunk open loop (default: the chunk length H).")
 OUT = flags.DEFINE_string("out", None, "Output directory (results.json, videos/; default under the workdir), "
-                          "or the results file itself when it ends in .json.")
+                          "or the results file itself when it ends in .json (DIR/NAME.json: videos and "
+                          "figures go to DIR/NAME/).")
 VIDEO = flags.DEFINE_bool("video", False, "Write videos of the first --videos_per_task episodes of each task.")
 VIDEOS_PER_TASK = flags.DEFINE_integer("videos_per_task", 2, "Episodes per task to film with --video.")
 
