@@ -83,6 +83,10 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.model.prompt_template = text.OPENVLA_PROMPT
   c.model.init_from = ""              # OpenVLA/Prismatic safetensors file or dir
   c.model.freeze_vision = False
+  # Resize the preset's LLM (0: the preset's own). A width keeps the preset's head size and its
+  # FFN / width and query / KV-head ratios; random init only (a pretrained LLM has its own shape).
+  c.model.llm_width = 0
+  c.model.llm_layers = 0
 
   c.objective = ml_collections.ConfigDict()
   c.objective.objective = objective

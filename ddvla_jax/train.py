@@ -196,6 +196,30 @@ def build_action_codec(cfg, bins: ActionTokenizer, dataset, workdir: str, resumi
                            max_len=o.fast_max_len)
 
 
+def _resized_llm(llm, m):
+  """The preset's LlamaConfig `llm` at `m.llm_width` x `m.llm_layers` (0: unchanged). The head
+  size stays, and the heads, KV heads and FFN scale with the width, so that a wider `mini` is
+  the same architecture with more channels rather than a different one."""
+  width, layers = int(m.get("llm_width", 0)), int(m.get("llm_layers", 0))
+  if width < 0 or layers < 0:
+    raise TrainingError(f"model.llm_width={width} / model.llm_layers={layers}: use a positive size, or 0 for the preset's")
+  if not (width or layers):
+    return llm
+  if m.init_from:
+    raise TrainingError("model.llm_width / model.llm_layers resize a randomly initialized LLM; "
+                        f"model.init_from={m.init_from!r} brings its own shape")
+  out = llm.replace(num_layers=layers or llm.num_layers)
+  if width and width != llm.hidden_size:
+    if width % llm.head_dim or (width // llm.head_dim) % (llm.num_heads // llm.num_kv_heads):
+      raise TrainingError(f"model.llm_width={width} must be a multiple of the preset's head size "
+                          f"{llm.head_dim} x its {llm.num_heads // llm.num_kv_heads} query heads per KV head")
+    heads = width // llm.head_dim
+    out = out.replace(hidden_size=width, num_heads=heads,
+                      num_kv_heads=heads * llm.num_kv_heads // llm.num_heads, head_dim=llm.head_dim,
+                      intermediate_size=int(round(llm.intermediate_size * width / llm.hidden_size / 8)) * 8)
+  return out
+
+
 def build_model_config(cfg, text_tokenizer, instructions, codec=None) -> vla_lib.VLAConfig:
   """The network shapes of this run: the preset, resized for the tokenizer's
   vocabulary and the data's prompts, with the attention mode the objective needs
@@ -210,7 +234,7 @@ def build_model_config(cfg, text_tokenizer, instructions, codec=None) -> vla_lib
     if m.init_from:
       raise TrainingError(f"text tokenizer has {text_tokenizer.vocab_size} ids but the pretrained LLM only {vocab}")
     vocab = int(math.ceil(text_tokenizer.vocab_size / 64) * 64)
-  llm = base.llm.replace(vocab_size=vocab, dtype=dtype, remat=m.remat, scan_layers=m.scan_layers)
+  llm = _resized_llm(base.llm, m).replace(vocab_size=vocab, dtype=dtype, remat=m.remat, scan_layers=m.scan_layers)
   vision = tuple(v.replace(dtype=m.dtype, remat=m.remat) for v in base.vision)
   return base.replace(llm=llm, vision=vision, num_views=m.num_views, horizon=m.horizon,
                       proprio_dim=8 if m.proprio else 0, film=m.film,

@@ -213,6 +213,44 @@ def test_prompt_length_is_derived_from_the_data_and_never_cuts_a_training_prompt
       train_lib.prompt_length(cfg, tok, instructions)
 
 
+def test_llm_width_and_layers_resize_the_preset_keeping_its_head_size_and_ratios():
+  """`model.llm_width` / `model.llm_layers` (the laptop recipe's capacity lever, docs/laptop.md):
+  a wider `mini` keeps head size 32, 2 query heads per KV head and FFN = 3 x width; bad sizes
+  and a pretrained LLM are refused with the field named."""
+  sys.path.insert(0, str(REPO))
+  from configs import mjx
+  from ddvla_jax import text
+  from ddvla_jax import train as train_lib
+  from ddvla_jax.models import vla as vla_lib
+  from ddvla_jax.train import TrainingError
+  instructions = ["pick up the bowl"]
+  cfg = mjx.get_config("mini")
+  tok = text.BuiltinTextTokenizer.build_for_prompts(instructions, template=cfg.model.prompt_template)
+  base = train_lib.build_model_config(cfg, tok, instructions).llm
+  assert (base.hidden_size, base.num_layers, base.num_heads, base.num_kv_heads, base.intermediate_size) == \
+      (128, 4, 4, 2, 384)
+  cfg.model.llm_width, cfg.model.llm_layers = 192, 6
+  llm = train_lib.build_model_config(cfg, tok, instructions).llm
+  assert (llm.hidden_size, llm.num_layers, llm.num_heads, llm.num_kv_heads, llm.head_dim, llm.intermediate_size) == \
+      (192, 6, 6, 3, 32, 576)
+  assert llm.vocab_size == base.vocab_size
+  # the resized network builds: 6 layers of d 192 against 4 of d 128 (shapes only, no init compute)
+  n = {c: vla_lib.param_count(jax.eval_shape(lambda c=c: vla_lib.init_params(c, jax.random.key(0))))
+       for c in (train_lib.build_model_config(mjx.get_config("mini"), tok, instructions),
+                 train_lib.build_model_config(cfg, tok, instructions))}
+  (n_base, n_wide) = n.values()
+  assert 3 * n_base > n_wide > 1.5 * n_base, n  # 1.44 M -> 3.48 M
+  cfg.model.llm_width = 160  # 5 heads of 32: not a whole number of KV groups of 2
+  with pytest.raises(TrainingError, match="model.llm_width=160 must be a multiple"):
+    train_lib.build_model_config(cfg, tok, instructions)
+  cfg.model.llm_width = -1
+  with pytest.raises(TrainingError, match="model.llm_width=-1"):
+    train_lib.build_model_config(cfg, tok, instructions)
+  cfg.model.llm_width, cfg.model.init_from = 192, "/some/openvla"
+  with pytest.raises(TrainingError, match="resize a randomly initialized LLM"):
+    train_lib.build_model_config(cfg, tok, instructions)
+
+
 def test_mjx_and_libero_configs_share_one_base_and_differ_only_in_their_data():
   """configs/mjx.py (MJX suite demos) and configs/libero.py (LIBERO RLDS) on configs/base.py:
   every preset and objective, one prompt template source, no dead data keys."""
