@@ -174,8 +174,9 @@ def init_sharded_params(model_config, rng: jax.Array, param_shardings):
 # An accelerator compiles the random init as kernels per parameter leaf and Adam's zero moments
 # likewise: `small` (407 leaves) spent 73-80 s compiling its train state on an H100 / H200 before
 # the first step, against ~21 s to compile the flax init on a 2-core host CPU. So a state that fits host
-# memory comfortably is built on the host and copied to its shardings once; a bigger one (7B) is
-# made in place on the devices, never whole on one host.
+# memory comfortably is built on the host and copied to its shardings once (measured on an H200,
+# 2026-12-19: `small`'s whole train state in 33 s, cold); a bigger one (7B) is made in place on
+# the devices, never whole on one host.
 HOST_INIT_MAX_BYTES = 8 << 30
 
 
@@ -203,9 +204,10 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
 
   Args:
     model_config: `VLAConfig`.
-    init_params: optional `(abstract_params, param_shardings) -> params` replacing the
-      flax init (a pretrained-weights loader; random values for timing); its result is
-      placed on the shardings.
+    init_params: optional `(abstract_params, shardings) -> params` replacing the
+      flax init (a pretrained-weights loader; random values for timing); `shardings` are
+      the param shardings, or the host CPU's on the host path, and the result is placed on
+      the param shardings.
     trainable: optional `params -> bool pytree` (False leaves are frozen).
     host: build the state on the host CPU (None: `init_on_host`).
   """
@@ -224,7 +226,10 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
   if init_params is None:
     params = init_sharded_params(model_config, rng, init_sh)
   else:
-    params = jax.device_put(init_params(nn.unbox(boxed), param_sh), init_sh)
+    # On the host path the loader makes its params on the host CPU, where the optimizer init runs:
+    # one copy to the mesh below instead of mesh -> host -> mesh.
+    load_sh = jax.tree_util.tree_map(lambda _: cpu, param_sh) if host else param_sh
+    params = jax.device_put(init_params(nn.unbox(boxed), load_sh), init_sh)
   tx = make_optimizer(opt_cfg, None if trainable is None else trainable(params))
   opt_sh = optimizer_shardings(tx, params, param_sh, rep)
   opt_state = compile_run_once(jax.jit(tx.init, out_shardings=cpu if host else opt_sh), params)(params)

@@ -64,6 +64,24 @@ def test_init_params_replaces_the_init_and_is_placed_on_the_shardings(mesh):
   assert [x.sharding for x in leaves] == jax.tree_util.tree_leaves(sh.params)
 
 
+def test_on_the_host_path_init_params_loads_onto_the_host_once(mesh):
+  """With `host=True` a weights loader is handed host-CPU shardings, so its params are made on
+  the host (where the optimizer init runs) and copied to the mesh once, not made on the mesh,
+  copied to the host for the optimizer and copied back."""
+  seen = []
+
+  def ones(abstract, shardings):
+    seen.extend(jax.tree_util.tree_leaves(shardings))
+    return jax.tree_util.tree_map(lambda a, s: jax.device_put(np.ones(a.shape, a.dtype), s), abstract, shardings)
+
+  state, sh = ts.create_train_state(TINY, ts.OptimizerConfig(), mesh, jax.random.key(0), init_params=ones, host=True)
+  cpu = jax.devices("cpu")[0]
+  assert seen and all(isinstance(s, jax.sharding.SingleDeviceSharding) and s.device_set == {cpu} for s in seen)
+  leaves = jax.tree_util.tree_leaves(state.params)
+  assert all(float(np.asarray(x).min()) == 1.0 for x in leaves)
+  assert [x.sharding for x in leaves] == jax.tree_util.tree_leaves(sh.params) and all(_on_mesh(state.opt_state, mesh))
+
+
 def test_train_and_benchmark_build_the_same_state_shardings(mesh, tmp_path, monkeypatch):
   """train.py and benchmarks/train_throughput.py both go through `create_train_state`, so the
   state they time is the state that trains (they had diverged: only the benchmark replicated
