@@ -104,3 +104,24 @@ def test_checker_finds_broken_links(tmp_path):
       "'docs/also_gone.md' does not exist", "'ddvla_jax/missing.py' does not exist",
       "'benchmarks/none.sh' does not exist"], bad
   assert [b.split(":")[1] for b in bad] == ["2", "7", "5", "2", "3"], bad
+
+
+def test_the_results_figure_is_built_from_the_committed_results_files(tmp_path):
+  """docs/make_results_figure.py reads every recipe's results.json (a run dir that is missing
+  or renamed fails here, not silently) and its numbers are the README's."""
+  import importlib.util
+  spec = importlib.util.spec_from_file_location("make_results_figure", REPO / "docs" / "make_results_figure.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  rows = mod.summarize()
+  assert len({r["label"] for r in rows}) == len(rows) == len(mod.RECIPES)
+  laptop = rows[0]["summary"]
+  assert laptop["n"] == 3 and laptop["episodes"] == 500 and rows[0]["cards"] == ["CPU"]
+  assert abs(laptop["mean"] - (275 + 239 + 244) / 1500) < 1e-9  # 50.5% in README.md and docs/laptop.md
+  assert all(len(r["per_task"]) == 10 for r in rows)
+  out = tmp_path / "fig.png"
+  mod.figure(rows, str(out))
+  assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+  import pytest
+  with pytest.raises(FileNotFoundError, match="no spatial results for recipe run 'nope'"):
+    mod.load(["nope"])

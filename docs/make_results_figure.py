@@ -1,0 +1,120 @@
+"""Writes docs/images/spatial_success.png: every committed MJX spatial-suite run, from its results.json.
+
+  python docs/make_results_figure.py            # -> docs/images/spatial_success.png
+
+One row per recipe (the runs of `RECIPES`, which differ only in their training seed): a dot per
+run, and for two or more seeds their mean with a bar of +- one population std
+(`evaluation.table.seed_summary`, the same numbers as the README). Left panel: the suite's
+success rate, with the laptop (70%) and GPU (90%) targets of issues 13 and 12. Right panel: the
+per-task success of each recipe (mean over its runs), since the weak tasks are the same ones
+across recipes. The card (or "CPU") of each run comes from its results.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from typing import Dict, List, Sequence, Tuple
+
+import numpy as np
+
+from ddvla_jax.evaluation import table
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(REPO, "benchmarks", "results")
+
+# (label, result dirs under benchmarks/results/ whose runs differ only in the training seed)
+RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
+    ("mini 5k (laptop recipe)", ("mjx_spatial_mini_5k_cpu", "mjx_spatial_mini_5k_seed1_cpu", "mjx_spatial_mini_5k_seed2_cpu")),
+    ("mini 10k steps", ("mjx_spatial_mini_10k_cpu", "mjx_spatial_mini_10k_seed1_cpu")),
+    ("mini 5k + augmentation", ("mjx_spatial_mini_5k_aug_cpu",)),
+    ("mini 5k, lr 1.5e-3", ("mjx_spatial_mini_5k_lr15_cpu",)),
+    ("small 3k, step 3000", ("mjx_spatial_small_3k_h200",)),
+    ("small 3k, step 2000 (cut)", ("mjx_spatial_small_3k_seed1_h200_step2000",)),
+    ("small, step 500 (cut)", ("mjx_spatial_small_h200_step500",)),
+)
+
+
+def load(dirs: Sequence[str], root: str = RESULTS) -> List[dict]:
+  """The spatial results.json of each run dir (a missing file is an error naming it)."""
+  out = []
+  for d in dirs:
+    path = os.path.join(root, d, "eval_spatial", "results.json")
+    if not os.path.isfile(path):
+      raise FileNotFoundError(f"{path}: no spatial results for recipe run {d!r}")
+    with open(path) as f:
+      out.append(json.load(f))
+  return out
+
+
+def _card(result: dict) -> str:
+  dev = result.get("device", "")
+  return "CPU" if dev.startswith("cpu") else dev.split(":", 1)[-1].replace("NVIDIA ", "").split(" ")[0]
+
+
+def summarize(recipes=RECIPES, root: str = RESULTS) -> List[Dict]:
+  """Per recipe: label, the runs' rates, seed_summary, cards, per-task mean rates [T]."""
+  rows = []
+  for label, dirs in recipes:
+    runs = load(dirs, root)
+    per_task = np.mean([[t["success_rate"] for t in r["tasks"]] for r in runs], axis=0)
+    rows.append({"label": label, "rates": [float(r["success_rate"]) for r in runs],
+                 "summary": table.seed_summary(runs), "cards": sorted({_card(r) for r in runs}),
+                 "per_task": per_task})
+  return rows
+
+
+def figure(rows: List[Dict], path: str) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  fig, (ax, ax2) = plt.subplots(1, 2, figsize=(14, 0.55 * len(rows) + 1.8), gridspec_kw={"width_ratios": [1.5, 1]})
+  ys = np.arange(len(rows))[::-1]
+  for y, row in zip(ys, rows):
+    s = row["summary"]
+    gpu = row["cards"] != ["CPU"]
+    color = "tab:green" if gpu else "tab:blue"
+    ax.scatter([100 * r for r in row["rates"]], [y] * len(row["rates"]), color=color, zorder=3, s=28)
+    if s["n"] > 1:
+      ax.errorbar(100 * s["mean"], y, xerr=100 * s["std"], fmt="|", color="k", ms=14, capsize=4, zorder=4)
+    ax.text(102, y, f"{table.format_mean_spread(s)}  (n={s['n']}, {s['episodes']} ep. each; {', '.join(row['cards'])})",
+            va="center", fontsize=8)
+  ax.axvline(70, color="tab:blue", ls="--", lw=1)
+  ax.axvline(90, color="tab:green", ls="--", lw=1)
+  ax.axvline(100, color="0.6", lw=0.8)
+  ax.text(69, ys[0] + 0.7, "laptop target 70%", color="tab:blue", fontsize=8, ha="right")
+  ax.text(91, ys[0] + 0.7, "GPU target 90%", color="tab:green", fontsize=8, ha="left")
+  ax.set_yticks(ys, [r["label"] for r in rows], fontsize=9)
+  ax.set_xlim(0, 160)  # right of 100: each row's mean +- std, seeds, episodes, card
+  ax.set_xticks(range(0, 101, 20))
+  ax.set_ylim(ys[-1] - 0.7, ys[0] + 1.2)
+  ax.set_xlabel("MJX spatial success, % (10 tasks x 50 seed-0 inits, T = 12)")
+  ax.grid(axis="x", alpha=0.3)
+  grid = np.stack([r["per_task"] for r in rows])
+  im = ax2.imshow(100 * grid, cmap="viridis", vmin=0, vmax=100, aspect="auto")
+  ax2.set_yticks([])  # the same rows, in the same order, as the left panel
+  ax2.set_xticks(np.arange(grid.shape[1]))
+  ax2.set_xlabel("task id (4, 9: the wooden-cabinet tasks)")
+  for (i, j), v in np.ndenumerate(grid):
+    ax2.text(j, i, f"{100 * v:.0f}", ha="center", va="center", fontsize=7, color="w" if v < 0.6 else "k")
+  fig.colorbar(im, ax=ax2, label="success %, mean over the recipe's runs")
+  fig.suptitle("Every committed MJX spatial run (blue: 2-core CPU, green: GPU, card named per row)", fontsize=10)
+  fig.tight_layout()
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+def main(argv=None) -> None:
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p.add_argument("--out", default=os.path.join(REPO, "docs", "images", "spatial_success.png"))
+  args = p.parse_args(argv)
+  rows = summarize()
+  figure(rows, args.out)
+  for r in rows:
+    print(f"{r['label']:<28} {table.format_mean_spread(r['summary']):>14}  n={r['summary']['n']}  {', '.join(r['cards'])}")
+  print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+  main()
