@@ -4,6 +4,7 @@
 #
 #   bash benchmarks/gpu_suite.sh env         # env_throughput: rendered + physics-only, B in {64,512,1024,4096}
 #   bash benchmarks/gpu_suite.sh train_eval  # small trained on MJX spatial demos + full-suite eval (mjx_train_eval.sh)
+#        (SEEDS="1 2": one run per training seed, back to back, each in its own workdir and $OUT/seedN/)
 #        (EVAL=0 / TRAIN=0: train only / evaluate only, two calls on one held machine: docs/gpu_recipe.md)
 #   bash benchmarks/gpu_suite.sh latency     # decode, decode_batch, decode_extra and policy in one go (~16 min: over one call's limit)
 #   bash benchmarks/gpu_suite.sh decode      # 7B decode-only latency per chunk (Policy._infer, no towers), B=1 (<4 min)
@@ -89,10 +90,21 @@ case "$PART" in
     step 80 render_micro python3 benchmarks/env_throughput.py --mode render --batch 512 4096 \
       --renderers unrolled major --out "$OUT/render.json" ;;
   train_eval)
-    OUT="$OUT" SUITE=${SUITE:-spatial} STEPS=${STEPS:-2000} EPISODES=${EPISODES:-50} \
-      TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 ${TRAIN_ARGS:-}" \
-      step 570 mjx_train_eval bash benchmarks/mjx_train_eval.sh
-    tail -5 "$OUT/mjx_train_eval.log" ;;
+    # SEEDS="1 2": one run per training seed, back to back in this call (each in its own workdir
+    # $WD_seedN and $OUT/seedN/, each with TRAIN_TIMEOUT / EVAL_TIMEOUT): with a warm compile
+    # cache a 3000-step `small` spatial run is ~4 min, so one call holds two (docs/gpu_recipe.md).
+    for s in ${SEEDS:-default}; do
+      sub=$OUT; name=mjx_train_eval; wd=${WD:-}; extra=""
+      if [ "$s" != default ]; then
+        sub=$OUT/seed$s; name=mjx_train_eval_seed$s; extra="--config.seed=$s"
+        wd=${WD:-/tmp/wd_small_${SUITE:-spatial}}_seed$s; mkdir -p "$sub"
+      fi
+      # (env, not a prefix on `step`: a prefix would also change $OUT inside step and pack)
+      step 570 $name env OUT="$sub" WD="$wd" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
+        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 $extra ${TRAIN_ARGS:-}" \
+        bash benchmarks/mjx_train_eval.sh
+      tail -5 "$OUT/$name.log"
+    done ;;
   latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train)
     C="--compile-cache $JAX_COMPILATION_CACHE_DIR"
     D="python3 benchmarks/decode_latency.py --append $C --out $OUT/decode_latency.json --md $OUT/decode_latency.md"

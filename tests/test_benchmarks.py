@@ -380,7 +380,7 @@ def test_env_throughput_tiny_report(tmp_path):
   assert saved["render"]["mjx_ray_baseline"]["pixel_id_agreement"] > 0.99
 
 
-def _gpu_suite(part, tmp_path):
+def _gpu_suite(part, tmp_path, **extra_env):
   """Runs benchmarks/gpu_suite.sh PART with `python3` replaced by a logger; returns (rc, logged argv lines)."""
   import subprocess
   shim = tmp_path / "bin"
@@ -389,7 +389,7 @@ def _gpu_suite(part, tmp_path):
   (shim / "python3").write_text(f'#!/bin/sh\necho "$*" >> {log}\n')
   (shim / "python3").chmod(0o755)
   env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"),
-             JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jaxcache"))
+             JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jaxcache"), **extra_env)
   # cwd = tmp_path: there is no .whl/ there, so the script installs nothing.
   r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_suite.sh"), part], cwd=tmp_path, env=env,
                      capture_output=True, text=True, timeout=60)
@@ -416,6 +416,30 @@ def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
   r, calls = _gpu_suite("env", tmp_path)
   assert [c.split()[0] for c in calls] == ["benchmarks/env_throughput.py"] * 3
   assert "--env-render on" in calls[0] and "--env-render off" in calls[1] and "--mode render" in calls[2]
+
+
+def test_gpu_suite_train_eval_runs_one_seed_after_another_in_their_own_folders(tmp_path):
+  """SEEDS="1 2": two training runs with --config.seed=N, each in its own workdir, evaluated into
+  its own seedN/ folder of the returned results (a shared workdir would resume seed 1 as seed 2)."""
+  import shutil
+  import tarfile
+  (tmp_path / "benchmarks").mkdir()
+  shutil.copy(os.path.join(ROOT, "benchmarks", "mjx_train_eval.sh"), tmp_path / "benchmarks")
+  for s in (1, 2):  # what a finished training run leaves (the logger shim trains nothing)
+    (tmp_path / f"wd_seed{s}").mkdir()
+    (tmp_path / f"wd_seed{s}" / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
+  r, calls = _gpu_suite("train_eval", tmp_path, SEEDS="1 2", WD=str(tmp_path / "wd"), STEPS="30")
+  assert r.returncode == 0, r.stdout + r.stderr
+  train = [c for c in calls if c.startswith("-m ddvla_jax.train")]
+  evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")]
+  assert len(train) == len(evals) == 2, calls
+  for s, t, e in zip((1, 2), train, evals):
+    assert f"--workdir={tmp_path}/wd_seed{s} " in t and f"--config.seed={s}" in t and "--config.train.steps=30" in t
+    assert f"--workdir={tmp_path}/wd_seed{s} " in e and f"/seed{s}/eval_spatial" in e
+  with tarfile.open(tmp_path / "out" / "results.tgz") as t:
+    names = set(t.getnames())
+  assert {"./mjx_train_eval_seed1.log", "./mjx_train_eval_seed2.log", "./seed1/command.txt",
+          "./seed2/train_metrics.jsonl"} <= names, sorted(names)
 
 
 def test_gpu_suite_bundles_its_files_and_carries_the_compile_cache(tmp_path):
