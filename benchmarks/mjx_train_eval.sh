@@ -13,6 +13,7 @@
 # TRAIN_TIMEOUT / EVAL_TIMEOUT (seconds, 0 = none): a cut training run keeps its
 # checkpoints and the latest complete one is evaluated. EVAL=0: train only; TRAIN=0: evaluate the
 # workdir's latest checkpoint only (the two GPU calls on one held machine of docs/gpu_recipe.md).
+# DIAGNOSE=1 (DIAGNOSE_TIMEOUT): then `python -m ddvla_jax.diagnose` into $OUT/heldout_$SUITE.json.
 set -euo pipefail
 OUT=${OUT:-/tmp/mjx_out}; SUITE=${SUITE:-spatial}; CONFIG=${CONFIG:-small}
 WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}
@@ -36,6 +37,10 @@ if [ "${EVAL:-1}" != 0 ]; then
   # shellcheck disable=SC2086
   timeout "$EVAL_TIMEOUT" python3 -m ddvla_jax.eval --workdir="$WD" --suite="$SUITE" --out="$OUT/eval_$SUITE" ${EVAL_ARGS:-} \
     || echo "eval exited with $?"
+fi
+if [ "${DIAGNOSE:-0}" = 1 ]; then  # held-out token accuracy per task (fresh demos, init seed 2)
+  timeout "${DIAGNOSE_TIMEOUT:-0}" python3 -m ddvla_jax.diagnose --workdir="$WD" --suite="$SUITE" \
+    --out="$OUT/heldout_$SUITE.json" || echo "diagnose exited with $?"
 fi
 t2=$(date +%s)
 cp "$WD/metrics.jsonl" "$OUT/train_metrics.jsonl"

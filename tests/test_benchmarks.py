@@ -428,7 +428,7 @@ def test_gpu_suite_train_eval_runs_one_seed_after_another_in_their_own_folders(t
   for s in (1, 2):  # what a finished training run leaves (the logger shim trains nothing)
     (tmp_path / f"wd_seed{s}").mkdir()
     (tmp_path / f"wd_seed{s}" / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
-  r, calls = _gpu_suite("train_eval", tmp_path, SEEDS="1 2", WD=str(tmp_path / "wd"), STEPS="30")
+  r, calls = _gpu_suite("train_eval", tmp_path, SEEDS="1 2", WD=str(tmp_path / "wd"), STEPS="30", DIAGNOSE="1")
   assert r.returncode == 0, r.stdout + r.stderr
   train = [c for c in calls if c.startswith("-m ddvla_jax.train")]
   evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")]
@@ -436,6 +436,8 @@ def test_gpu_suite_train_eval_runs_one_seed_after_another_in_their_own_folders(t
   for s, t, e in zip((1, 2), train, evals):
     assert f"--workdir={tmp_path}/wd_seed{s} " in t and f"--config.seed={s}" in t and "--config.train.steps=30" in t
     assert f"--workdir={tmp_path}/wd_seed{s} " in e and f"/seed{s}/eval_spatial" in e
+  diag = [c for c in calls if c.startswith("-m ddvla_jax.diagnose")]  # DIAGNOSE=1: after each eval
+  assert [f"/seed{s}/heldout_spatial.json" in d and f"wd_seed{s} " in d for s, d in zip((1, 2), diag)] == [True, True]
   with tarfile.open(tmp_path / "out" / "results.tgz") as t:
     names = set(t.getnames())
   assert {"./mjx_train_eval_seed1.log", "./mjx_train_eval_seed2.log", "./seed1/command.txt",
