@@ -61,7 +61,7 @@ def test_unknown_names_raise(goal):
     suite_lib.make_env("kitchen")
   with pytest.raises(ValueError, match=r"unknown perturbation 'weather' \(bad part\(s\) \['weather'\]\)"):
     suite_lib.make_env("goal", perturbation="weather", render=False)
-  with pytest.raises(ValueError, match="unknown perturbation 'lang\+fog'"):
+  with pytest.raises(ValueError, match=r"unknown perturbation 'lang\+fog'"):
     suite_lib.parse_perturbation("lang+fog")
   assert suite_lib.parse_perturbation("lang+vision") == {"lang", "vision"} and not suite_lib.parse_perturbation(None)
   with pytest.raises(ValueError, match="unknown camera"):
