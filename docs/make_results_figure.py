@@ -29,6 +29,7 @@ RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("mini 10k steps", ("mjx_spatial_mini_10k_cpu", "mjx_spatial_mini_10k_seed1_cpu")),
     ("mini 5k + augmentation", ("mjx_spatial_mini_5k_aug_cpu",)),
     ("mini 5k, lr 1.5e-3", ("mjx_spatial_mini_5k_lr15_cpu",)),
+    ("mini d192, 3k (same wall)", ("mjx_spatial_mini_w192_3k_cpu",)),
     ("small 3k, step 3000", ("mjx_spatial_small_3k_h200",)),
     ("small 3k, step 2000 (cut)", ("mjx_spatial_small_3k_seed1_h200_step2000",)),
     ("small, step 500 (cut)", ("mjx_spatial_small_h200_step500",)),
