@@ -93,15 +93,13 @@ case "$PART" in
     # SEEDS="1 2": one run per training seed, back to back in this call (each in its own workdir
     # $WD_seedN and $OUT/seedN/, each with TRAIN_TIMEOUT / EVAL_TIMEOUT): with a warm compile
     # cache a 3000-step `small` spatial run is ~4 min, so one call holds two (docs/gpu_recipe.md).
+    # (mjx_train_eval.sh's SEED sets config.seed and the workdir suffix.)
     for s in ${SEEDS:-default}; do
-      sub=$OUT; name=mjx_train_eval; wd=${WD:-}; extra=""
-      if [ "$s" != default ]; then
-        sub=$OUT/seed$s; name=mjx_train_eval_seed$s; extra="--config.seed=$s"
-        wd=${WD:-/tmp/wd_small_${SUITE:-spatial}}_seed$s; mkdir -p "$sub"
-      fi
+      sub=$OUT; name=mjx_train_eval; seed=""
+      if [ "$s" != default ]; then sub=$OUT/seed$s; name=mjx_train_eval_seed$s; seed=$s; mkdir -p "$sub"; fi
       # (env, not a prefix on `step`: a prefix would also change $OUT inside step and pack)
-      step 570 $name env OUT="$sub" WD="$wd" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
-        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 $extra ${TRAIN_ARGS:-}" \
+      step 570 $name env OUT="$sub" SEED="$seed" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
+        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 ${TRAIN_ARGS:-}" \
         bash benchmarks/mjx_train_eval.sh
       tail -5 "$OUT/$name.log"
     done ;;

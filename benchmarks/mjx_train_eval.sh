@@ -16,12 +16,13 @@
 # DIAGNOSE=1 (DIAGNOSE_TIMEOUT): then `python -m ddvla_jax.diagnose` into $OUT/heldout_$SUITE.json.
 set -euo pipefail
 OUT=${OUT:-/tmp/mjx_out}; SUITE=${SUITE:-spatial}; CONFIG=${CONFIG:-small}
-WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}
+WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}${SEED:+_seed$SEED}  # SEED (optional): config.seed, and its own workdir
 TRAIN_TIMEOUT=${TRAIN_TIMEOUT:-0}; EVAL_TIMEOUT=${EVAL_TIMEOUT:-0}
 args=(--config=configs/mjx.py:$CONFIG --workdir="$WD" --config.data.suite="$SUITE")
 [ -n "${STEPS:-}" ] && args+=(--config.train.steps="$STEPS" --config.optim.total_steps="$STEPS")
 [ -n "${EPISODES:-}" ] && args+=(--config.data.episodes_per_task="$EPISODES")
 [ -n "${BATCH:-}" ] && args+=(--config.train.batch_size="$BATCH")
+[ -n "${SEED:-}" ] && args+=(--config.seed="$SEED")
 mkdir -p "$OUT"
 cmd="python3 -m ddvla_jax.train ${args[*]} ${TRAIN_ARGS:-}"
 echo "$cmd" > "$OUT/command.txt"

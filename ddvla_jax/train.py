@@ -200,7 +200,7 @@ def _resized_llm(llm, m):
   """The preset's LlamaConfig `llm` at `m.llm_width` x `m.llm_layers` (0: unchanged). The head
   size stays, and the heads, KV heads and FFN scale with the width, so that a wider `mini` is
   the same architecture with more channels rather than a different one."""
-  width, layers = int(m.get("llm_width", 0)), int(m.get("llm_layers", 0))
+  width, layers = int(m.llm_width), int(m.llm_layers)
   if width < 0 or layers < 0:
     raise TrainingError(f"model.llm_width={width} / model.llm_layers={layers}: use a positive size, or 0 for the preset's")
   if not (width or layers):

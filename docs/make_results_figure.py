@@ -12,12 +12,12 @@ across recipes. The card (or "CPU") of each run comes from its results.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from ddvla_jax.evaluation import results as results_lib
 from ddvla_jax.evaluation import table
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -43,8 +43,7 @@ def load(dirs: Sequence[str], root: str = RESULTS) -> List[dict]:
     path = os.path.join(root, d, "eval_spatial", "results.json")
     if not os.path.isfile(path):
       raise FileNotFoundError(f"{path}: no spatial results for recipe run {d!r}")
-    with open(path) as f:
-      out.append(json.load(f))
+    out.append(results_lib.read_results(path))  # validated, as every results reader does
   return out
 
 
