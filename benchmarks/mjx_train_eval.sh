@@ -14,6 +14,8 @@
 # checkpoints and the latest complete one is evaluated. EVAL=0: train only; TRAIN=0: evaluate the
 # workdir's latest checkpoint only (the two GPU calls on one held machine of docs/gpu_recipe.md).
 # DIAGNOSE=1 (DIAGNOSE_TIMEOUT): then `python -m ddvla_jax.diagnose` into $OUT/heldout_$SUITE.json.
+# WEIGHTS="ema params" (with TRAIN_ARGS=--config.optim.ema_decay=...): one eval per choice of params,
+# into $OUT/eval_${SUITE}_<w> (the trained params are a run without EMA's: a paired comparison).
 set -euo pipefail
 OUT=${OUT:-/tmp/mjx_out}; SUITE=${SUITE:-spatial}; CONFIG=${CONFIG:-small}
 WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}${SEED:+_seed$SEED}  # SEED (optional): config.seed, and its own workdir
@@ -35,9 +37,12 @@ if [ "${TRAIN:-1}" != 0 ]; then
 fi
 t1=$(date +%s)
 if [ "${EVAL:-1}" != 0 ]; then
-  # shellcheck disable=SC2086
-  timeout "$EVAL_TIMEOUT" python3 -m ddvla_jax.eval --workdir="$WD" --suite="$SUITE" --out="$OUT/eval_$SUITE" ${EVAL_ARGS:-} \
-    || echo "eval exited with $?"
+  for w in ${WEIGHTS:-auto}; do
+    dest=$OUT/eval_$SUITE; [ -n "${WEIGHTS:-}" ] && dest=${dest}_$w
+    # shellcheck disable=SC2086
+    timeout "$EVAL_TIMEOUT" python3 -m ddvla_jax.eval --workdir="$WD" --suite="$SUITE" --out="$dest" --weights="$w" \
+      ${EVAL_ARGS:-} || echo "eval exited with $?"
+  done
 fi
 if [ "${DIAGNOSE:-0}" = 1 ]; then  # held-out token accuracy per task (fresh demos, init seed 2)
   timeout "${DIAGNOSE_TIMEOUT:-0}" python3 -m ddvla_jax.diagnose --workdir="$WD" --suite="$SUITE" \

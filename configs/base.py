@@ -118,6 +118,7 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.optim.b1 = 0.9
   c.optim.b2 = 0.95
   c.optim.grad_clip = 1.0
+  c.optim.ema_decay = 0.0  # > 0: an EMA of the params, saved with each checkpoint and served by eval (train_step.ema_rate)
 
   c.data = ml_collections.ConfigDict()
   c.data.source = source

@@ -15,6 +15,7 @@ Layout of a workdir:
       checkpoints/<step>/        orbax CheckpointManager steps, items:
         params                   model params (eval restores only this)
         opt_state                optimizer state and step counter
+        ema_params               an EMA of params (only with optim.ema_decay > 0; served by default)
         extra                    JSON: step, rng key data, data-iterator state
 
 Orbax writes each step into a temporary directory and renames it when
@@ -238,7 +239,7 @@ class Checkpointer:
     options = ocp.CheckpointManagerOptions(create=not read_only, enable_async_checkpointing=async_save,
                                            read_only=read_only, cleanup_tmp_directories=not read_only, **keep)
     self.manager = ocp.CheckpointManager(self.directory, options=options,
-                                         item_names=("params", "opt_state", "extra"))
+                                         item_names=("params", "opt_state", "extra", "ema_params"))
 
   def latest_step(self) -> Optional[int]:
     return self.manager.latest_step()
@@ -246,18 +247,30 @@ class Checkpointer:
   def all_steps(self):
     return list(self.manager.all_steps())
 
-  def save(self, step: int, params, opt_state, extra: dict, force: bool = False) -> bool:
-    args = ocp.args.Composite(params=ocp.args.StandardSave(params),
-                              opt_state=ocp.args.StandardSave(opt_state),
-                              extra=ocp.args.JsonSave(extra))
-    return self.manager.save(int(step), args=args, force=force)
+  def save(self, step: int, params, opt_state, extra: dict, force: bool = False, ema_params=None) -> bool:
+    items = dict(params=ocp.args.StandardSave(params), opt_state=ocp.args.StandardSave(opt_state),
+                 extra=ocp.args.JsonSave(extra))
+    if ema_params is not None:
+      items["ema_params"] = ocp.args.StandardSave(ema_params)
+    return self.manager.save(int(step), args=ocp.args.Composite(**items), force=force)
 
-  def restore(self, step: int, abstract_params, abstract_opt_state=None):
-    """Restores (params, opt_state or None, extra) at `step` onto the given shardings."""
+  def has_ema(self, step: int) -> bool:
+    """Whether step `step` holds EMA params (a run with optim.ema_decay > 0)."""
+    return os.path.isdir(os.path.join(self.step_dir(step), "ema_params"))
+
+  def restore(self, step: int, abstract_params, abstract_opt_state=None, item: str = "params"):
+    """Restores (params, opt_state or None, extra) at `step` onto the given shardings.
+
+    `item`: which params: "params" (the trained ones) or "ema_params" (their EMA, `has_ema`)."""
     if step not in self.manager.all_steps():
       raise CheckpointError(f"step {step} is not among the complete checkpoints {self.all_steps()} "
                             f"in {self.directory}")
-    items = {"params": ocp.args.StandardRestore(abstract_params), "extra": ocp.args.JsonRestore()}
+    if item not in ("params", "ema_params"):
+      raise ValueError(f"item={item!r} is not 'params' or 'ema_params'")
+    if item == "ema_params" and not self.has_ema(step):
+      raise CheckpointError(f"checkpoint step {step} in {self.directory} holds no EMA params (trained with "
+                            "optim.ema_decay = 0)")
+    items = {item: ocp.args.StandardRestore(abstract_params), "extra": ocp.args.JsonRestore()}
     if abstract_opt_state is not None:
       items["opt_state"] = ocp.args.StandardRestore(abstract_opt_state)
     _quiet_abandoned_reads()  # before: the sibling reads may be collected while orbax unwinds
@@ -268,7 +281,7 @@ class Checkpointer:
       raise CheckpointError(f"checkpoint step {step} does not restore: {_restore_failure(self.step_dir(step), e)}; "
                             f"other complete steps in {self.directory}: {others or 'none'}"
                             + (" (choose one with --step=N)" if others else "")) from e
-    return out["params"], out.get("opt_state") if abstract_opt_state is not None else None, out["extra"]
+    return out[item], out.get("opt_state") if abstract_opt_state is not None else None, out["extra"]
 
   def step_dir(self, step: int) -> str:
     return os.path.join(self.directory, str(int(step)))

@@ -71,6 +71,7 @@ def _sample_flow(apply, args, rng, c, b, decode_config, attention):
 
 # decoder kind -> sampler `(apply, model args, rng, VLAConfig, B, DecodeConfig, attention) -> (output, trace)`.
 SAMPLERS = {"diffusion": _sample_diffusion, "ar": _sample_autoregressive, "flow": _sample_flow}
+WEIGHTS = ("auto", "ema", "params")  # from_checkpoint's choice of params (checkpoints.Checkpointer.restore)
 
 
 def generate(model: vla_lib.VLA, params, inputs: Dict[str, Array], rng: Array, *,
@@ -132,6 +133,8 @@ class Policy:
     source_image_size: side of the camera images it was trained on (MJX demos are rendered at
       `data.render_size`; evaluation renders at this size), 0 = unknown.
     step: checkpoint step (for result files).
+    weights: which params of the checkpoint these are: "params" (as trained) or "ema" (their
+      EMA, `optim.ema_decay`); recorded in result files.
     on_bad_prompt: 'warn' (once per kind and policy) or 'error' (ValueError) for an empty
       instruction, one whose words are all out of the vocabulary, or one cut at max_prompt_len;
       `infer(..., return_info=True)` reports them per row either way.
@@ -148,12 +151,15 @@ class Policy:
   crop_scale: float = 1.0
   prompt_template: Optional[str] = None
   step: Optional[int] = None
+  weights: str = "params"
   on_bad_prompt: str = "warn"
   source_image_size: int = 0
 
   def __post_init__(self):
     if self.decoder not in SAMPLERS:
       raise ValueError(f"decoder={self.decoder!r} is not one of {tuple(SAMPLERS)}")
+    if self.weights not in WEIGHTS[1:]:
+      raise ValueError(f"weights={self.weights!r} is not one of {WEIGHTS[1:]}")
     if self.on_bad_prompt not in ("warn", "error"):
       raise ValueError(f"on_bad_prompt={self.on_bad_prompt!r} is not one of ('warn', 'error')")
     self._warned = set()
@@ -368,9 +374,13 @@ class Policy:
 
   # ---------------------------------------------------------- checkpoints
   @classmethod
-  def from_checkpoint(cls, workdir: str, step: Optional[int] = None, **overrides) -> "Policy":
+  def from_checkpoint(cls, workdir: str, step: Optional[int] = None, weights: str = "auto",
+                      **overrides) -> "Policy":
     """Params (latest complete step by default) + `meta/policy.json` + the text tokenizer of a
-    training workdir; nothing else is read (see policy_spec.py for workdirs without a spec)."""
+    training workdir; nothing else is read (see policy_spec.py for workdirs without a spec).
+
+    weights: "auto" (the EMA params where the checkpoint has them, else the trained ones),
+    "ema" (an error without them) or "params" (the trained ones)."""
     from ddvla_jax import checkpoints
     spec = PolicySpec.load(workdir)
     text_tok = checkpoints.load_text_tokenizer(workdir)
@@ -378,10 +388,14 @@ class Policy:
     steps = ckpt.all_steps()
     if not steps:
       raise checkpoints.CheckpointError(f"no complete checkpoint in {ckpt.directory}")
+    if weights not in WEIGHTS:
+      raise ValueError(f"weights={weights!r} is not one of {WEIGHTS}")
     step = max(steps) if step is None else int(step)
+    if weights == "auto":
+      weights = "ema" if step in steps and ckpt.has_ema(step) else "params"
     abstract = jax.eval_shape(lambda: nn.unbox(vla_lib.init_params(spec.model, jax.random.key(0))))
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
-    params, _, _ = ckpt.restore(step, abstract)
+    params, _, _ = ckpt.restore(step, abstract, item="ema_params" if weights == "ema" else "params")
     ckpt.close()
-    return cls.from_spec(spec, params, text_tok, step=step, **overrides)
+    return cls.from_spec(spec, params, text_tok, step=step, weights=weights, **overrides)

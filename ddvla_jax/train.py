@@ -311,6 +311,8 @@ def _check_optimizer(cfg) -> None:
       raise TrainingError(f"optim.{key}={o[key]} must be in [0, 1)")
   if o.grad_clip <= 0:
     raise TrainingError(f"optim.grad_clip={o.grad_clip} must be > 0")
+  if not 0.0 <= o.get("ema_decay", 0.0) < 1.0:
+    raise TrainingError(f"optim.ema_decay={o.ema_decay} must be in [0, 1) (0: no EMA)")
   if o.warmup_steps < 0 or o.total_steps < 1:
     raise TrainingError(f"optim.warmup_steps={o.warmup_steps} must be >= 0 and optim.total_steps="
                         f"{o.total_steps} >= 1")
@@ -482,6 +484,14 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
     s, params, opt_state, extra = start
     iterator.set_state(extra["data"])  # hosts move in lockstep: one position serves all
     state = state.replace(step=jnp.asarray(extra["step"], jnp.int32), params=params, opt_state=opt_state)
+    if state.ema_params is not None:
+      if ckpt.has_ema(s):
+        ema, _, _ = ckpt.restore(s, checkpoints.abstract_like(params, param_sh), item="ema_params")
+      else:  # EMA switched on at resume: it starts from the restored params
+        print(f"note: checkpoint step {s} has no EMA params; the EMA starts from its params", file=sys.stderr,
+              flush=True)
+        ema = jax.jit(lambda p: jax.tree_util.tree_map(jnp.copy, p), out_shardings=param_sh)(params)
+      state = state.replace(ema_params=ema)
     logging.info("resumed from step %d", s)
   step0 = int(state.step)
   clock.append(("train state" + (" + restore" if start is not None else ""), time.perf_counter()))
@@ -510,7 +520,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
 
   def save(step):
     extra = {"step": step, "data": iterator.get_state(), "seed": cfg.seed}
-    ckpt.save(step, state.params, state.opt_state, extra, force=True)
+    ckpt.save(step, state.params, state.opt_state, extra, force=True, ema_params=state.ema_params)
 
   try:
     for step in range(step0, total):

@@ -92,6 +92,16 @@ class OptimizerConfig:
   b1: float = 0.9
   b2: float = 0.95
   grad_clip: float = 1.0
+  ema_decay: float = 0.0   # 0: off; else an EMA of the params is kept, saved and served (`ema_rate`)
+
+
+def ema_rate(decay: float, step) -> jax.Array:
+  """The EMA's decay at optimizer step `step` (0-based): min(decay, (1 + t) / (10 + t)).
+
+  The warm-up keeps the first updates from being dominated by the random init (with a fixed
+  0.999 the EMA would still be 37% init after 1000 steps)."""
+  t = jnp.asarray(step, jnp.float32)
+  return jnp.minimum(jnp.float32(decay), (1.0 + t) / (10.0 + t))
 
 
 def lr_schedule(cfg: OptimizerConfig) -> optax.Schedule:
@@ -125,14 +135,20 @@ def make_optimizer(cfg: OptimizerConfig, trainable_mask=None) -> optax.GradientT
 
 @flax.struct.dataclass
 class TrainState:
+  """step [] int32, params, opt_state, and `ema_params` (an EMA of params, like params; None
+  when `ema_decay` is 0)."""
   step: jax.Array
   params: Any
   opt_state: Any
   tx: optax.GradientTransformation = flax.struct.field(pytree_node=False)
+  ema_params: Any = None
+  ema_decay: float = flax.struct.field(pytree_node=False, default=0.0)
 
   @classmethod
-  def create(cls, params, tx: optax.GradientTransformation) -> "TrainState":
-    return cls(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), tx=tx)
+  def create(cls, params, tx: optax.GradientTransformation, ema_decay: float = 0.0) -> "TrainState":
+    ema = jax.tree_util.tree_map(jnp.copy, params) if ema_decay > 0 else None
+    return cls(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), tx=tx,
+               ema_params=ema, ema_decay=ema_decay)
 
 
 def optimizer_shardings(tx: optax.GradientTransformation, params, param_shardings, replicated):
@@ -235,8 +251,13 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
   opt_state = compile_run_once(jax.jit(tx.init, out_shardings=cpu if host else opt_sh), params)(params)
   if host:
     params, opt_state = jax.device_put((params, opt_state), (param_sh, opt_sh))
-  state = TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state, tx=tx)
-  return state, TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx)
+  ema = ema_sh = None
+  if opt_cfg.ema_decay > 0:  # its own buffers (the step donates the state): starts equal to params
+    ema, ema_sh = jax.jit(lambda p: jax.tree_util.tree_map(jnp.copy, p), out_shardings=param_sh)(params), param_sh
+  state = TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state, tx=tx,
+                     ema_params=ema, ema_decay=opt_cfg.ema_decay)
+  return state, TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx, ema_params=ema_sh,
+                           ema_decay=opt_cfg.ema_decay)
 
 
 def make_action_inputs(cfg: ObjectiveConfig, tokens: jax.Array, rng: jax.Array,
@@ -338,7 +359,11 @@ def train_step(state: TrainState, batch: Dict[str, jax.Array], rng: jax.Array, *
   metrics = dict(metrics, grad_norm=optax.tree.norm(grads))
   if schedule is not None:
     metrics["lr"] = schedule(state.step)
-  return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+  ema = state.ema_params
+  if ema is not None:
+    d = ema_rate(state.ema_decay, state.step)
+    ema = jax.tree_util.tree_map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
+  return state.replace(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema), metrics
 
 
 def make_train_step(apply_fn: ApplyFn, tokenizer: ActionTokenizer, cfg: ObjectiveConfig,

@@ -444,6 +444,27 @@ def test_gpu_suite_train_eval_runs_one_seed_after_another_in_their_own_folders(t
           "./seed2/train_metrics.jsonl"} <= names, sorted(names)
 
 
+def test_mjx_train_eval_evaluates_each_choice_of_params_into_its_own_folder(tmp_path):
+  """WEIGHTS="ema params": the EMA and the trained params of one run, one eval each (a paired
+  comparison), into eval_<suite>_<w>; without WEIGHTS one eval of the default choice (auto)."""
+  import shutil
+  (tmp_path / "benchmarks").mkdir()
+  shutil.copy(os.path.join(ROOT, "benchmarks", "mjx_train_eval.sh"), tmp_path / "benchmarks")
+  (tmp_path / "wd").mkdir()
+  (tmp_path / "wd" / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
+  r, calls = _gpu_suite("train_eval", tmp_path, WD=str(tmp_path / "wd"), WEIGHTS="ema params",
+                        TRAIN_ARGS="--config.optim.ema_decay=0.999")
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert any("--config.optim.ema_decay=0.999" in c for c in calls if c.startswith("-m ddvla_jax.train"))
+  evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")]
+  assert len(evals) == 2, calls
+  assert "/eval_spatial_ema " in evals[0] and "--weights=ema" in evals[0]
+  assert "/eval_spatial_params " in evals[1] and "--weights=params" in evals[1]
+  r, calls = _gpu_suite("train_eval", tmp_path, WD=str(tmp_path / "wd"))
+  evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")][2:]  # the calls log is shared by both runs
+  assert len(evals) == 1 and "/eval_spatial " in evals[0] and "--weights=auto" in evals[0], calls
+
+
 def test_gpu_suite_bundles_its_files_and_carries_the_compile_cache(tmp_path):
   """The device returns at most 8 files of $OUT: the parts' files come back packed in one
   results.tgz, and the compile cache in jaxcache-<card>.tgz, which a later job on the same card

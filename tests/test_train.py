@@ -331,3 +331,30 @@ def test_a_read_only_checkpointer_logs_no_warnings(tmp_path):
   finally:
     logging.getLogger().removeHandler(h)
   assert [r.getMessage() for r in records if r.levelno >= logging.WARNING] == []
+
+
+def test_ema_is_saved_resumed_and_served_by_default(tiny_run, tmp_path, tiny_args, jax_cache_env):
+  """optim.ema_decay > 0: every checkpoint holds the EMA (switched on at a resume it starts from the
+  restored params, with a note; a later resume restores it), Policy.from_checkpoint serves it by
+  default and records which params it serves, and the trained params stay available."""
+  from ddvla_jax import checkpoints
+  from ddvla_jax.policy import Policy
+  wd = tmp_path / "wd"
+  shutil.copytree(tiny_run["wd"], wd)  # 16 steps without EMA
+  flags = (*tiny_run["flags"][1:], "--config.optim.ema_decay=0.9")
+  p = run_module(TRAIN, *tiny_args(wd, tiny_run["data"], *flags, "--config.train.steps=20"), env=jax_cache_env)
+  assert "has no EMA params; the EMA starts from its params" in p.stderr
+  p = run_module(TRAIN, *tiny_args(wd, tiny_run["data"], *flags, "--config.train.steps=24"), env=jax_cache_env)
+  assert "no EMA params" not in p.stderr  # restored from step 20
+  ckpt = checkpoints.Checkpointer(str(wd), read_only=True)
+  assert [ckpt.has_ema(s) for s in sorted(ckpt.all_steps())] == [False, True, True]  # steps 16, 20, 24
+  ckpt.close()
+  ema, raw = Policy.from_checkpoint(str(wd)), Policy.from_checkpoint(str(wd), weights="params")
+  assert (ema.weights, raw.weights, ema.step) == ("ema", "params", 24)
+  assert np.array_equal(jax.tree_util.tree_leaves(raw.params)[0], jax.tree_util.tree_leaves(_final_params(wd, 24))[0])
+  diff = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+          for a, b in zip(jax.tree_util.tree_leaves(ema.params), jax.tree_util.tree_leaves(raw.params))]
+  assert max(diff) > 0  # 8 EMA updates lag the params
+  with pytest.raises(checkpoints.CheckpointError, match="holds no EMA params"):
+    Policy.from_checkpoint(str(wd), step=16, weights="ema")
+  assert Policy.from_checkpoint(str(wd), step=16).weights == "params"  # auto without an EMA

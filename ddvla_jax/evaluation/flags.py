@@ -4,6 +4,7 @@
 same spellings (`_`, absl booleans `--video` / `--novideo`) for the same things:
 
   --workdir --step              the checkpoint (train.py defines the same two flags)
+  --weights                     its EMA or its trained params (auto: the EMA where there is one)
   --suite --tasks --episodes_per_task --seed --max_steps --replan --out --video --videos_per_task
   --steps --ranking --tau0 --temperature --remask --eta_max --schedule --candidates --remask_scope --decoder
   --decode=FIELD=VALUE          decoder settings (None keeps the checkpoint's)
@@ -27,6 +28,8 @@ def _shared_flag(define, name, *args, **kwargs):
 
 WORKDIR = _shared_flag(flags.DEFINE_string, "workdir", None, "Training workdir (meta/ + checkpoints/).")
 STEP = _shared_flag(flags.DEFINE_integer, "step", None, "Checkpoint step (default: latest complete).")
+WEIGHTS = flags.DEFINE_enum("weights", "auto", ["auto", "ema", "params"], "Which params of the checkpoint: "
+                            "auto (the EMA where it was trained with optim.ema_decay > 0), ema, params.")
 SUITE = flags.DEFINE_string("suite", None, "MJX: spatial | object | goal | long | all (default spatial). "
                             "LIBERO: libero_spatial | libero_object | libero_goal | libero_10 | libero_90 or a "
                             "LIBERO-PRO suite (<suite>_lan | _object | _swap | _task); required.")

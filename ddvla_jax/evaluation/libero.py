@@ -321,7 +321,8 @@ def _policy_and_tag():
     raise checkpoints.CheckpointError(f"--step={step} is not among the complete checkpoints {sorted(steps)} "
                                       f"in {ckpt.directory}")
   step = max(steps) if step is None else step  # pinned now, so every worker loads the same one
-  return policies_lib.CheckpointPolicy(workdir, step, tuple(overrides.items())), f"step{step}"
+  return (policies_lib.CheckpointPolicy(workdir, step, tuple(overrides.items()), eval_flags.WEIGHTS.value),
+          f"step{step}")
 
 
 def run(argv: Sequence[str]) -> Dict[str, Any]:

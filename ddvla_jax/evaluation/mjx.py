@@ -137,7 +137,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
             # chunks the codec could not decode (FAST; executed as its fallback): always 0 for the other heads
             "decode_failures": int(failures.sum()),
             "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))}, "decoder": decoder_info(policy),
-            "checkpoint_step": policy.step, "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
+            "checkpoint_step": policy.step, "weights": policy.weights, "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
             "compile_time_s": compile_s, "date": datetime.date.today().isoformat()}
   if decode_stats:
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
@@ -217,7 +217,8 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
     if s not in SUITES:
       raise EvalError(f"unknown suite {s!r}; known: {SUITES} or 'all'")
   task_ids = eval_flags.parse_task_ids(eval_flags.TASKS.value)
-  policy = CheckpointPolicy(workdir, eval_flags.STEP.value, tuple(eval_flags.decode_overrides().items()))()
+  policy = CheckpointPolicy(workdir, eval_flags.STEP.value, tuple(eval_flags.decode_overrides().items()),
+                            eval_flags.WEIGHTS.value)()
   freq = None
   if os.path.exists(checkpoints.meta_path(workdir, "token_frequency.json")):
     freq = np.asarray(checkpoints.read_meta(workdir, "token_frequency.json"))

@@ -187,10 +187,11 @@ class CheckpointPolicy:
   workdir: str
   step: Optional[int] = None
   decode: tuple = ()  # ((field, value), ...) for Policy.with_decoding
+  weights: str = "auto"  # Policy.from_checkpoint's: auto | ema | params
 
   def __call__(self):
     from ddvla_jax.policy import Policy
-    policy = Policy.from_checkpoint(self.workdir, step=self.step)
+    policy = Policy.from_checkpoint(self.workdir, step=self.step, weights=self.weights)
     if not self.decode:
       return policy
     known = [f.name for f in dataclasses.fields(policy.decode_config)] + ["decoder"]
