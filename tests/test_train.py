@@ -93,6 +93,22 @@ def test_partial_checkpoint_is_never_picked(tmp_path):
   ckpt.close()
 
 
+def test_a_checkpoint_keeps_the_ema_params_beside_the_trained_ones(tmp_path):
+  from ddvla_jax import checkpoints
+  ckpt = checkpoints.Checkpointer(str(tmp_path), async_save=False)
+  params, ema = {"w": jnp.ones((3,))}, {"w": jnp.full((3,), 0.5)}
+  ckpt.save(4, params, {"m": jnp.zeros((3,))}, {"step": 4, "data": {}})
+  ckpt.save(8, params, {"m": jnp.zeros((3,))}, {"step": 8, "data": {}}, ema_params=ema)
+  ckpt.close()
+  ckpt = checkpoints.Checkpointer(str(tmp_path), read_only=True)
+  assert (ckpt.has_ema(4), ckpt.has_ema(8)) == (False, True)
+  np.testing.assert_array_equal(ckpt.restore(8, params, item="ema_params")[0]["w"], 0.5)
+  np.testing.assert_array_equal(ckpt.restore(8, params)[0]["w"], 1.0)
+  with pytest.raises(checkpoints.CheckpointError, match="step 4 .* holds no EMA params"):
+    ckpt.restore(4, params, item="ema_params")
+  ckpt.close()
+
+
 def test_bad_inputs_fail_fast_with_named_problem(tmp_path, tiny_dataset, tiny_args, jax_cache_env):
   empty = tmp_path / "empty"
   empty.mkdir()
@@ -333,6 +349,7 @@ def test_a_read_only_checkpointer_logs_no_warnings(tmp_path):
   assert [r.getMessage() for r in records if r.levelno >= logging.WARNING] == []
 
 
+@pytest.mark.slow  # two tiny training runs (~140 s on 2 busy cores); the item itself: the checkpointer test above
 def test_ema_is_saved_resumed_and_served_by_default(tiny_run, tmp_path, tiny_args, jax_cache_env):
   """optim.ema_decay > 0: every checkpoint holds the EMA (switched on at a resume it starts from the
   restored params, with a note; a later resume restores it), Policy.from_checkpoint serves it by
