@@ -91,12 +91,16 @@ def figure(rows: List[Dict], path: str) -> None:
   ax.set_xlabel("MJX spatial success, % (10 tasks x 50 seed-0 inits, T = 12)")
   ax.grid(axis="x", alpha=0.3)
   grid = np.stack([r["per_task"] for r in rows])
-  im = ax2.imshow(100 * grid, cmap="viridis", vmin=0, vmax=100, aspect="auto")
+  # The heatmap's rows sit at the left panel's y values and share its limits, so each row lines up
+  # with its label (the left panel has headroom above the first row for the target labels).
+  im = ax2.imshow(100 * grid, cmap="viridis", vmin=0, vmax=100, aspect="auto", origin="upper",
+                  extent=(-0.5, grid.shape[1] - 0.5, ys[-1] - 0.5, ys[0] + 0.5))
+  ax2.set_ylim(ax.get_ylim())
   ax2.set_yticks([])  # the same rows, in the same order, as the left panel
   ax2.set_xticks(np.arange(grid.shape[1]))
   ax2.set_xlabel("task id (4, 9: the wooden-cabinet tasks)")
   for (i, j), v in np.ndenumerate(grid):
-    ax2.text(j, i, f"{100 * v:.0f}", ha="center", va="center", fontsize=7, color="w" if v < 0.6 else "k")
+    ax2.text(j, ys[i], f"{100 * v:.0f}", ha="center", va="center", fontsize=7, color="w" if v < 0.6 else "k")
   fig.colorbar(im, ax=ax2, label="success %, mean over the recipe's runs")
   fig.suptitle("Every committed MJX spatial run (blue: 2-core CPU, green: GPU, card named per row)", fontsize=10)
   fig.tight_layout()
