@@ -157,26 +157,28 @@ def test_training_uses_the_model_configs_attention():
 
 def test_ema_params_follow_the_warmed_up_recurrence_and_are_absent_when_off():
   """ema_{t+1} = d_t ema_t + (1 - d_t) params_{t+1}, d_t = min(decay, (1 + t) / (10 + t)); the
-  trained params are those of a run without EMA (the EMA only watches)."""
-  prompts, actions = _task()
-  cfg, model, tok, state, step = _setup(steps=5)
+  trained params are those of a run without EMA (the EMA only watches). A one-table model
+  (logits = a row per input token) keeps the compiles short; the step is the shipped one."""
+  tok = ActionTokenizer.from_stats(-np.ones(7), np.ones(7))
+  apply_fn = lambda params, batch, inputs, time=None: jnp.take(params["table"], inputs, axis=0)  # [B, L, K]
+  params = {"table": jax.random.normal(jax.random.key(0), (tok.mask_id + 1, 256)) * 0.1}
+  opt = ts.OptimizerConfig(learning_rate=1e-2, warmup_steps=1, total_steps=20)
+  step = ts.make_train_step(apply_fn, tok, ts.ObjectiveConfig())
+  state = ts.TrainState.create({"table": jnp.array(params["table"])},
+                               ts.make_optimizer(opt))
+  ema_state = ts.TrainState.create({"table": jnp.array(params["table"])}, ts.make_optimizer(opt), ema_decay=0.5)
   assert state.ema_params is None
-  ema_state = ts.TrainState.create(jax.tree_util.tree_map(jnp.array, state.params), state.tx, ema_decay=0.5)
-  ref = jax.tree_util.tree_map(np.asarray, ema_state.ema_params)
-  np.testing.assert_array_equal(jax.tree_util.tree_leaves(ref)[0], jax.tree_util.tree_leaves(state.params)[0])
-  for i in range(5):
-    batch = _batch(prompts, actions, np.arange(NUM_TASKS))
+  np.testing.assert_array_equal(ema_state.ema_params["table"], params["table"])
+  ref = np.asarray(params["table"])
+  actions = np.random.default_rng(0).uniform(-1, 1, (4, H, 7)).astype(np.float32)
+  for i in range(12):
+    batch = {"actions": jnp.asarray(actions)}
     state, _ = step(state, batch, jax.random.key(i))
     ema_state, _ = step(ema_state, batch, jax.random.key(i))
-    d = min(0.5, (1 + i) / (10 + i))  # warm-up for the first steps, then the decay itself (i >= 8)
-    ref = jax.tree_util.tree_map(lambda e, p: d * e + (1 - d) * np.asarray(p), ref, state.params)
+    d = min(0.5, (1 + i) / (10 + i))  # the warm-up for the first 8 steps, then the decay itself
+    ref = d * ref + (1 - d) * np.asarray(state.params["table"])
   assert state.ema_params is None
-  for x, y in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(ema_state.params)):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  moved = False
-  for e, r, p in zip(jax.tree_util.tree_leaves(ema_state.ema_params), jax.tree_util.tree_leaves(ref),
-                     jax.tree_util.tree_leaves(state.params)):
-    np.testing.assert_allclose(np.asarray(e), r, rtol=1e-5, atol=1e-6)
-    moved |= not np.allclose(np.asarray(e), np.asarray(p))
-  assert moved  # the EMA lags the params
+  np.testing.assert_array_equal(np.asarray(state.params["table"]), np.asarray(ema_state.params["table"]))
+  np.testing.assert_allclose(np.asarray(ema_state.ema_params["table"]), ref, rtol=1e-5, atol=1e-6)
+  assert not np.allclose(ref, np.asarray(state.params["table"]))  # the EMA lags the params
   assert float(ts.ema_rate(0.999, 0)) == pytest.approx(0.1) and float(ts.ema_rate(0.999, 10 ** 6)) == pytest.approx(0.999)
