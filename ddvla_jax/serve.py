@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
   p.add_argument("--workdir", required=True, help="training workdir (meta/ + checkpoints/)")
   p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest complete one)")
+  p.add_argument("--weights", default="auto", choices=("auto", "ema", "params"),
+                 help="the checkpoint's EMA params or its trained ones (auto: the EMA where there is one)")
   p.add_argument("--host", default="127.0.0.1", help="bind address; 0.0.0.0 exposes the server to the network")
   p.add_argument("--port", type=int, default=8000, help="TCP port (0: any free port, printed at start)")
   p.add_argument("--image_size", type=_image_shape, default=None,
@@ -134,7 +136,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
   try:
     t = time.perf_counter()
-    policy = Policy.from_checkpoint(args.workdir, step=args.step)
+    policy = Policy.from_checkpoint(args.workdir, step=args.step, weights=args.weights)
     load_s = time.perf_counter() - t
     changes = decode_changes(args.decode)
     if changes:

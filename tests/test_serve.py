@@ -133,6 +133,7 @@ def test_metadata_matches_the_checkpoint(server, policy):
   meta = Client("127.0.0.1", server.port).get_server_metadata()
   c = policy.config
   assert meta["checkpoint_step"] == STEP and meta["action_horizon"] == c.horizon == 2 and meta["action_dim"] == 7
+  assert meta["weights"] == "params"  # a run without EMA
   assert meta["camera_keys"] == ["observation/image", "observation/wrist_image"]
   assert meta["image_shape"] == [S, S, 3] and meta["state_dim"] == 8 and meta["max_prompt_tokens"] == c.max_prompt_len
   assert meta["decode_config"] == policy.decode_config.to_dict() and meta["decode_config"]["steps"] == 4

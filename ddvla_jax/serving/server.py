@@ -131,7 +131,7 @@ class PolicyServer:
         "model_image_size": c.image_size, "state_key": self.keys.state_key, "state_dim": c.proprio_dim,
         "prompt_key": self.keys.prompt_key, "max_prompt_tokens": c.max_prompt_len,
         "prompt_overflow": self.prompt_overflow, "seed_key": SEED_KEY, "default_seed": 0,
-        "decoder": p.decoder, "decode_config": p.decode_config.to_dict(), "checkpoint_step": p.step,
+        "decoder": p.decoder, "decode_config": p.decode_config.to_dict(), "checkpoint_step": p.step, "weights": p.weights,
         "batch_buckets": list(self.batcher.buckets), "max_wait_ms": 1000 * self.batcher.max_wait_s,
         "max_message_bytes": self.max_message_bytes,
         "compile_s": {str(b): round(t, 3) for b, t in self.compile_times.items()},  # str keys: msgpack maps
