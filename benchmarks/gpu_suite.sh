@@ -98,8 +98,11 @@ case "$PART" in
       sub=$OUT; name=mjx_train_eval; seed=""
       if [ "$s" != default ]; then sub=$OUT/seed$s; name=mjx_train_eval_seed$s; seed=$s; mkdir -p "$sub"; fi
       # (env, not a prefix on `step`: a prefix would also change $OUT inside step and pack)
+      # EMA 0.999 (EMA=0: none), and both the EMA and the trained params evaluated (WEIGHTS): the EMA
+      # never changes the training, so each run is a paired comparison (mini: 60.6% vs 48.8%, seed 2).
       step 570 $name env OUT="$sub" SEED="$seed" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
-        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 ${TRAIN_ARGS:-}" \
+        WEIGHTS="${WEIGHTS-ema params}" \
+        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 --config.optim.ema_decay=${EMA:-0.999} ${TRAIN_ARGS:-}" \
         bash benchmarks/mjx_train_eval.sh
       tail -5 "$OUT/$name.log"
     done ;;

@@ -428,7 +428,8 @@ def test_gpu_suite_train_eval_runs_one_seed_after_another_in_their_own_folders(t
   for s in (1, 2):  # what a finished training run leaves (the logger shim trains nothing)
     (tmp_path / f"wd_seed{s}").mkdir()
     (tmp_path / f"wd_seed{s}" / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
-  r, calls = _gpu_suite("train_eval", tmp_path, SEEDS="1 2", WD=str(tmp_path / "wd"), STEPS="30", DIAGNOSE="1")
+  r, calls = _gpu_suite("train_eval", tmp_path, SEEDS="1 2", WD=str(tmp_path / "wd"), STEPS="30", DIAGNOSE="1",
+                        WEIGHTS="")
   assert r.returncode == 0, r.stdout + r.stderr
   train = [c for c in calls if c.startswith("-m ddvla_jax.train")]
   evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")]
@@ -445,22 +446,23 @@ def test_gpu_suite_train_eval_runs_one_seed_after_another_in_their_own_folders(t
 
 
 def test_mjx_train_eval_evaluates_each_choice_of_params_into_its_own_folder(tmp_path):
-  """WEIGHTS="ema params": the EMA and the trained params of one run, one eval each (a paired
-  comparison), into eval_<suite>_<w>; without WEIGHTS one eval of the default choice (auto)."""
+  """WEIGHTS="ema params" (gpu_suite's default, with EMA 0.999): the EMA and the trained params of one
+  run, one eval each (a paired comparison), into eval_<suite>_<w>; WEIGHTS="" one eval of the default
+  choice (auto)."""
   import shutil
   (tmp_path / "benchmarks").mkdir()
   shutil.copy(os.path.join(ROOT, "benchmarks", "mjx_train_eval.sh"), tmp_path / "benchmarks")
   (tmp_path / "wd").mkdir()
   (tmp_path / "wd" / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
-  r, calls = _gpu_suite("train_eval", tmp_path, WD=str(tmp_path / "wd"), WEIGHTS="ema params",
-                        TRAIN_ARGS="--config.optim.ema_decay=0.999")
+  r, calls = _gpu_suite("train_eval", tmp_path, WD=str(tmp_path / "wd"))  # gpu_suite's default: EMA, both
   assert r.returncode == 0, r.stdout + r.stderr
   assert any("--config.optim.ema_decay=0.999" in c for c in calls if c.startswith("-m ddvla_jax.train"))
   evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")]
   assert len(evals) == 2, calls
   assert "/eval_spatial_ema " in evals[0] and "--weights=ema" in evals[0]
   assert "/eval_spatial_params " in evals[1] and "--weights=params" in evals[1]
-  r, calls = _gpu_suite("train_eval", tmp_path, WD=str(tmp_path / "wd"))
+  r, calls = _gpu_suite("train_eval", tmp_path, WD=str(tmp_path / "wd"), WEIGHTS="", EMA="0")
+  assert [c for c in calls if c.startswith("-m ddvla_jax.train")][-1].split()[-1] == "--config.optim.ema_decay=0"
   evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")][2:]  # the calls log is shared by both runs
   assert len(evals) == 1 and "/eval_spatial " in evals[0] and "--weights=auto" in evals[0], calls
 
