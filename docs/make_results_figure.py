@@ -23,11 +23,13 @@ from ddvla_jax.evaluation import table
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "benchmarks", "results")
 
-# (label, result dirs under benchmarks/results/ whose runs differ only in the training seed)
+# (label, result dirs under benchmarks/results/ whose runs differ only in the training seed; DIR:EVAL names
+# an eval folder other than eval_spatial, e.g. the EMA params' eval_spatial_ema)
 RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("mini 5k (laptop recipe)", ("mjx_spatial_mini_5k_cpu", "mjx_spatial_mini_5k_seed1_cpu", "mjx_spatial_mini_5k_seed2_cpu")),
     ("mini 10k steps", ("mjx_spatial_mini_10k_cpu", "mjx_spatial_mini_10k_seed1_cpu")),
     ("mini 5k + augmentation", ("mjx_spatial_mini_5k_aug_cpu",)),
+    ("mini 5k + EMA 0.999 (its EMA)", ("mjx_spatial_mini_5k_seed2_ema_cpu:eval_spatial_ema",)),
     ("mini 5k, lr 1.5e-3", ("mjx_spatial_mini_5k_lr15_cpu",)),
     ("mini d192, 3k (same wall)", ("mjx_spatial_mini_w192_3k_cpu",)),
     ("small 3k, step 3000", ("mjx_spatial_small_3k_h200",)),
@@ -37,10 +39,12 @@ RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
 
 
 def load(dirs: Sequence[str], root: str = RESULTS) -> List[dict]:
-  """The spatial results.json of each run dir (a missing file is an error naming it)."""
+  """The spatial results.json of each run dir (`DIR` or `DIR:EVAL_FOLDER`; a missing file is an error
+  naming it)."""
   out = []
   for d in dirs:
-    path = os.path.join(root, d, "eval_spatial", "results.json")
+    run, _, sub = d.partition(":")
+    path = os.path.join(root, run, sub or "eval_spatial", "results.json")
     if not os.path.isfile(path):
       raise FileNotFoundError(f"{path}: no spatial results for recipe run {d!r}")
     out.append(results_lib.read_results(path))  # validated, as every results reader does

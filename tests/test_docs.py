@@ -119,6 +119,8 @@ def test_the_results_figure_is_built_from_the_committed_results_files(tmp_path):
   assert laptop["n"] == 3 and laptop["episodes"] == 500 and rows[0]["cards"] == ["CPU"]
   assert abs(laptop["mean"] - (275 + 239 + 244) / 1500) < 1e-9  # 50.5% in README.md and docs/laptop.md
   assert all(len(r["per_task"]) == 10 for r in rows)
+  ema = next(r for r in rows if "EMA" in r["label"])  # DIR:EVAL reads that eval folder (60.6%), not eval_spatial
+  assert ema["rates"] == [303 / 500]
   out = tmp_path / "fig.png"
   mod.figure(rows, str(out))
   assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
