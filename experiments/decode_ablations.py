@@ -3,6 +3,10 @@
     python experiments/decode_ablations.py --workdir=DIR --suite=goal --out=experiments/results/decode_goal
     python experiments/decode_ablations.py --workdir=DIR --groups=order,steps --seeds=0,1,2 --out=...
     python experiments/decode_ablations.py --table --out=...      # rebuild ablations.md from the files only
+    python experiments/decode_ablations.py --workdir=DIR ... -- --weights=params   # extra eval flags after --
+
+A checkpoint trained with an EMA is evaluated through its EMA params unless `-- --weights=params`;
+the seeds of a row must agree (`evaluation.table.seed_summary` refuses a mix).
 
 Every (group, setting, seed) is one `python -m ddvla_jax.eval` run with the setting's decoder
 flags and `--seed` (the decoding and rollout seed; the init states are always the seed-0

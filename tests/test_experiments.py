@@ -29,6 +29,10 @@ def test_seed_summary_mean_std_and_refuses_mixed_runs():
     seed_summary([_result(0.5, episodes=10), _result(0.5, episodes=20)])
   with pytest.raises(ValueError):
     seed_summary([])
+  # A file from before the EMA counts as the trained params; mixing those with EMA params is refused.
+  assert seed_summary([_result(0.5), {**_result(0.7), "weights": "params"}])["n"] == 2
+  with pytest.raises(ValueError, match="differ in the params evaluated"):
+    seed_summary([_result(0.5), {**_result(0.7), "weights": "ema"}])
 
 
 def test_plan_names_ood_groups_and_rejects_unknown():

@@ -37,6 +37,10 @@ def seed_summary(results) -> Dict[str, Any]:
   suites = {r["suite"] for r in results}
   if len(episodes) > 1 or len(suites) > 1:
     raise ValueError(f"seed_summary: runs differ in suite {sorted(suites)} or episodes {sorted(episodes)}")
+  weights = {r.get("weights", "params") for r in results}  # files from before the EMA: the trained params
+  if len(weights) > 1:
+    raise ValueError(f"seed_summary: runs differ in the params evaluated {sorted(weights)} (EMA vs trained: "
+                     "evaluate every seed with the same --weights)")
   return {**spread([float(r["success_rate"]) for r in results]), "episodes": episodes.pop(),
           "suite": suites.pop(), "device": results[0].get("device", "")}
 
