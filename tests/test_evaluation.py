@@ -73,6 +73,8 @@ def test_one_table_for_both_benchmarks():
   mjx_like = dict(r, benchmark="mjx", suite="goal", perturbation="lang+vision", complete=None)
   assert format_table(mjx_like).startswith("suite goal / lang+vision  step None")
   assert "(incomplete)" in format_table(dict(r, complete=False))
+  assert "  step None  EMA params  " in format_table(dict(r, weights="ema")).splitlines()[0]
+  assert "EMA" not in format_table(dict(r, weights="params")).splitlines()[0]
 
 
 def test_both_clis_and_train_share_one_flag_set():

@@ -7,13 +7,14 @@ from typing import Any, Dict
 def format_table(result: Dict[str, Any]) -> str:
   """Header line, one line per task (successes / episodes, instruction), the total.
 
-    suite spatial / lang  step 4  cpu
+    suite spatial / lang  step 4  EMA params  cpu      ("EMA params" only for weights == "ema")
     task   success  instruction
        0    1/2     pick up the black bowl ...
      all    25.0%  (4 episodes, 3.1 s)
   """
   head = f"suite {result['suite']}" + (f" / {result['perturbation']}" if result.get("perturbation") else "")
-  head += f"  step {result['checkpoint_step']}  {result['device']}"
+  head += f"  step {result['checkpoint_step']}" + ("  EMA params" if result.get("weights") == "ema" else "")
+  head += f"  {result['device']}"
   if result.get("complete") is False:
     head += "  (incomplete)"
   lines = [head, f"{'task':>4}  {'success':>8}  instruction"]
