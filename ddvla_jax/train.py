@@ -490,7 +490,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
       else:  # EMA switched on at resume: it starts from the restored params
         print(f"note: checkpoint step {s} has no EMA params; the EMA starts from its params", file=sys.stderr,
               flush=True)
-        ema = jax.jit(lambda p: jax.tree_util.tree_map(jnp.copy, p), out_shardings=param_sh)(params)
+        ema = ts.start_ema(params, param_sh)
       state = state.replace(ema_params=ema)
     logging.info("resumed from step %d", s)
   step0 = int(state.step)

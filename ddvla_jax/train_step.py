@@ -104,6 +104,12 @@ def ema_rate(decay: float, step) -> jax.Array:
   return jnp.minimum(jnp.float32(decay), (1.0 + t) / (10.0 + t))
 
 
+def start_ema(params, shardings=None):
+  """The EMA's first value: a copy of `params` in its own buffers (the step donates the state),
+  placed on `shardings` (default: where params are)."""
+  return jax.jit(lambda p: jax.tree_util.tree_map(jnp.copy, p), out_shardings=shardings)(params)
+
+
 def lr_schedule(cfg: OptimizerConfig) -> optax.Schedule:
   """Linear warmup then cosine decay to `end_lr_ratio * learning_rate`."""
   return optax.warmup_cosine_decay_schedule(
@@ -146,7 +152,7 @@ class TrainState:
 
   @classmethod
   def create(cls, params, tx: optax.GradientTransformation, ema_decay: float = 0.0) -> "TrainState":
-    ema = jax.tree_util.tree_map(jnp.copy, params) if ema_decay > 0 else None
+    ema = start_ema(params) if ema_decay > 0 else None
     return cls(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), tx=tx,
                ema_params=ema, ema_decay=ema_decay)
 
@@ -253,7 +259,7 @@ def create_train_state(model_config, opt_cfg: OptimizerConfig, mesh, rng: jax.Ar
     params, opt_state = jax.device_put((params, opt_state), (param_sh, opt_sh))
   ema = ema_sh = None
   if opt_cfg.ema_decay > 0:  # its own buffers (the step donates the state): starts equal to params
-    ema, ema_sh = jax.jit(lambda p: jax.tree_util.tree_map(jnp.copy, p), out_shardings=param_sh)(params), param_sh
+    ema, ema_sh = start_ema(params, param_sh), param_sh
   state = TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state, tx=tx,
                      ema_params=ema, ema_decay=opt_cfg.ema_decay)
   return state, TrainState(step=rep, params=param_sh, opt_state=opt_sh, tx=tx, ema_params=ema_sh,
