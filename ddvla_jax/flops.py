@@ -33,11 +33,32 @@ def compiled_flops(compiled: Any) -> Optional[float]:
   return _flops(compiled)
 
 
+def _host_flops(lowered: Any) -> Optional[float]:
+  """XLA's HLO cost analysis of a lowered program's module, run by the CPU client, or None.
+
+  Backends behind the PJRT C API (the CUDA plugin of jax 0.11 among them) refuse
+  `Lowered.cost_analysis()` (NotImplementedError, which jax turns into None). The unoptimized
+  module is the same HLO whatever the target, so the host's analysis counts the same dots.
+  Uses jax internals (`_lowering.hlo()`, `hlo_module_cost_analysis`): any failure is a None."""
+  try:
+    from jax._src import xla_bridge
+    from jax._src.lib import _jax
+    module = lowered._lowering.hlo().as_hlo_module()  # pylint: disable=protected-access
+    cost = _jax.hlo_module_cost_analysis(xla_bridge.get_backend("cpu"), module)
+  except Exception:  # noqa: BLE001  (internals moved, or no CPU client)
+    return None
+  flops = float(cost.get("flops", 0.0)) if cost else 0.0
+  return flops if flops > 0 and math.isfinite(flops) else None
+
+
 def lowered_flops(lowered: Any, devices: int = 1) -> Optional[float]:
   """XLA's FLOP count of a lowered program before compiler optimization, per device (the global
   count / `devices`), or None. Every dot is still an HLO op here, on any backend; remat recompute
-  is counted (it is explicit in the lowered program)."""
+  is counted (it is explicit in the lowered program). Where the backend does not cost lowered
+  programs (GPUs through the PJRT C API), the host CPU client costs the same module."""
   flops = _flops(lowered)
+  if flops is None:
+    flops = _host_flops(lowered)
   return None if flops is None else flops / max(int(devices), 1)
 
 

@@ -218,6 +218,30 @@ def test_llama_flops_match_xla_count():
   assert flops.lowered_flops(lowered, devices=4) == pytest.approx(flops.lowered_flops(lowered) / 4)
 
 
+def test_lowered_flops_falls_back_to_the_host_where_the_backend_refuses():
+  """The CUDA plugin refuses `Lowered.cost_analysis()` (jax returns None): on an H200 the train
+  benchmark's cross-check came back null. The host's analysis of the same module must count it."""
+  f = jax.jit(lambda a, b: jnp.tanh(a @ b))
+  lowered = f.lower(jnp.ones((64, 32)), jnp.ones((32, 16)))
+  direct = flops.lowered_flops(lowered)
+
+  class Refusing:  # what a PJRT C-API backend's Lowered looks like to lowered_flops
+    _lowering = lowered._lowering  # pylint: disable=protected-access
+
+    def cost_analysis(self):
+      return None
+
+  assert direct is not None and direct >= 2 * 64 * 32 * 16
+  assert flops.lowered_flops(Refusing()) == direct
+  assert flops.lowered_flops(Refusing(), devices=2) == direct / 2
+
+  class Opaque:  # neither path available: None, never an exception or a zero
+    def cost_analysis(self):
+      raise NotImplementedError
+
+  assert flops.lowered_flops(Opaque()) is None
+
+
 @pytest.mark.parametrize("head", ["tokens", "flow"])
 def test_action_head_flops_match_xla_count(head):
   """The head's analytic FLOPs (K-way logits, or the flow head's in/out projections, which once
