@@ -16,6 +16,9 @@
 # DIAGNOSE=1 (DIAGNOSE_TIMEOUT): then `python -m ddvla_jax.diagnose` into $OUT/heldout_$SUITE.json.
 # WEIGHTS="ema params" (with TRAIN_ARGS=--config.optim.ema_decay=...): one eval per choice of params,
 # into $OUT/eval_${SUITE}_<w> (the trained params are a run without EMA's: a paired comparison).
+# EVAL_STEPS="1000 2000 3000": one eval per kept checkpoint (train.keep must keep them), into
+# $OUT/eval_${SUITE}_step<N>[_<w>]: where along the schedule the policy acts best. Each eval has its
+# own EVAL_TIMEOUT, and the first one compiles the policy (~110 s on an H200 when the cache misses).
 set -euo pipefail
 OUT=${OUT:-/tmp/mjx_out}; SUITE=${SUITE:-spatial}; CONFIG=${CONFIG:-small}
 WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}${SEED:+_seed$SEED}  # SEED (optional): config.seed, and its own workdir
@@ -37,11 +40,14 @@ if [ "${TRAIN:-1}" != 0 ]; then
 fi
 t1=$(date +%s)
 if [ "${EVAL:-1}" != 0 ]; then
-  for w in ${WEIGHTS:-auto}; do
-    dest=$OUT/eval_$SUITE; [ -n "${WEIGHTS:-}" ] && dest=${dest}_$w
-    # shellcheck disable=SC2086
-    timeout "$EVAL_TIMEOUT" python3 -m ddvla_jax.eval --workdir="$WD" --suite="$SUITE" --out="$dest" --weights="$w" \
-      ${EVAL_ARGS:-} || echo "eval exited with $?"
+  for st in ${EVAL_STEPS:-latest}; do
+    for w in ${WEIGHTS:-auto}; do
+      dest=$OUT/eval_$SUITE; [ -n "${EVAL_STEPS:-}" ] && dest=${dest}_step$st; [ -n "${WEIGHTS:-}" ] && dest=${dest}_$w
+      sarg=(); [ "$st" != latest ] && sarg=(--step="$st")
+      # shellcheck disable=SC2086
+      timeout "$EVAL_TIMEOUT" python3 -m ddvla_jax.eval --workdir="$WD" --suite="$SUITE" --out="$dest" --weights="$w" \
+        "${sarg[@]}" ${EVAL_ARGS:-} || echo "eval exited with $?"
+    done
   done
 fi
 if [ "${DIAGNOSE:-0}" = 1 ]; then  # held-out token accuracy per task (fresh demos, init seed 2)

@@ -489,6 +489,15 @@ def test_mjx_train_eval_evaluates_each_choice_of_params_into_its_own_folder(tmp_
   assert [c for c in calls if c.startswith("-m ddvla_jax.train")][-1].split()[-1] == "--config.optim.ema_decay=0"
   evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")][2:]  # the calls log is shared by both runs
   assert len(evals) == 1 and "/eval_spatial " in evals[0] and "--weights=auto" in evals[0], calls
+  assert "--step=" not in evals[0]  # the latest checkpoint unless EVAL_STEPS names some
+  # EVAL_STEPS: one eval per (checkpoint, params), each in its own folder; KEEP keeps the checkpoints.
+  r, calls = _gpu_suite("train_eval", tmp_path, WD=str(tmp_path / "wd"), EVAL_STEPS="1000 2000", KEEP="6")
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert "--config.train.keep=6" in [c for c in calls if c.startswith("-m ddvla_jax.train")][-1]
+  evals = [c for c in calls if c.startswith("-m ddvla_jax.eval")][3:]
+  assert [(e.split("--out=")[1].split()[0].rsplit("/", 1)[1], e.split("--step=")[1].split()[0]) for e in evals] == [
+      ("eval_spatial_step1000_ema", "1000"), ("eval_spatial_step1000_params", "1000"),
+      ("eval_spatial_step2000_ema", "2000"), ("eval_spatial_step2000_params", "2000")], evals
 
 
 def test_gpu_suite_bundles_its_files_and_carries_the_compile_cache(tmp_path):
