@@ -34,6 +34,7 @@ RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("mini d192, 3k (same wall)", ("mjx_spatial_mini_w192_3k_cpu",)),
     ("small 3k, step 3000", ("mjx_spatial_small_3k_h200",)),
     ("small 3k, step 2000 (cut)", ("mjx_spatial_small_3k_seed1_h200_step2000",)),
+    ("small 6k, step 6000", ("mjx_spatial_small_6k_seed1_h200:eval_spatial_params",)),
     ("small, step 500 (cut)", ("mjx_spatial_small_h200_step500",)),
 )
 
