@@ -99,7 +99,7 @@ case "$PART" in
       if [ "$s" != default ]; then sub=$OUT/seed$s; name=mjx_train_eval_seed$s; seed=$s; mkdir -p "$sub"; fi
       # (env, not a prefix on `step`: a prefix would also change $OUT inside step and pack)
       # EMA 0.999 (EMA=0: none), and both the EMA and the trained params evaluated (WEIGHTS): the EMA
-      # never changes the training, so each run is a paired comparison (mini: 60.6% vs 48.8%, seed 2).
+      # never changes the training, so each run is a paired comparison (mini, two seeds: +11.8 and -6.8 points, a tie).
       # EVAL_STEPS="1000 2000 3000" KEEP=6: evaluate several checkpoints of the schedule (`small` overfits
       # 500 demos: 64.0% at step 2000, 50.6% at step 6000 of a longer schedule).
       step 570 $name env OUT="$sub" SEED="$seed" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
