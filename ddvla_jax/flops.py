@@ -15,6 +15,11 @@ def _flops(program: Any) -> Optional[float]:
     cost = program.cost_analysis()
   except Exception:  # noqa: BLE001  (not every backend implements it)
     return None
+  return _cost_flops(cost)
+
+
+def _cost_flops(cost: Any) -> Optional[float]:
+  """The positive, finite 'flops' entry of a cost analysis (a dict, or a list of one), or None."""
   if isinstance(cost, (list, tuple)):
     cost = cost[0] if cost else None
   if not cost or "flops" not in cost:
@@ -47,8 +52,7 @@ def _host_flops(lowered: Any) -> Optional[float]:
     cost = _jax.hlo_module_cost_analysis(xla_bridge.get_backend("cpu"), module)
   except Exception:  # noqa: BLE001  (internals moved, or no CPU client)
     return None
-  flops = float(cost.get("flops", 0.0)) if cost else 0.0
-  return flops if flops > 0 and math.isfinite(flops) else None
+  return _cost_flops(cost)
 
 
 def lowered_flops(lowered: Any, devices: int = 1) -> Optional[float]:
