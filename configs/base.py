@@ -33,9 +33,9 @@ _PRESETS = {
     # the laptop recipe: 2 CPU cores, ~70 min end to end with cached demos (docs/laptop.md); two cores, so the
     # host pipeline runs in the train loop (num_workers 0); no augmentation (at 5000 steps it tied the
     # recipe, 52.6% vs 50.5 +- 3.2, for ~20% less throughput: the model underfits, docs/laptop.md)
-    # EMA 0.999: over training seeds 0 and 2 the EMA params tie the same runs' trained params (53.5 +- 7.1
-    # vs 51.0 +- 2.2; per seed +11.8 and -6.8 points); kept since it never changes the training and every
-    # run then gives both numbers (benchmarks/results/mjx_spatial_mini_5k_seed{0,2}_ema_cpu/)
+    # EMA 0.999: over training seeds 0, 1 and 2 the EMA params tie the same runs' trained params (46.3 +- 11.7
+    # vs 45.7 +- 7.8; per seed -6.8, -3.0 and +11.8 points); kept since it never changes the training and every
+    # run then gives both numbers (benchmarks/results/mjx_spatial_mini_5k_seed{0,1,2}_ema_cpu/)
     "mini": {"data.render_size": 64, "data.num_workers": 0, "data.augment": False, "optim.learning_rate": 3e-3,
              "optim.warmup_steps": 100, "optim.b2": 0.99, "optim.ema_decay": 0.999, "train.steps": 5000,
              "train.batch_size": 32, "train.log_every": 50, "train.save_every": 500},

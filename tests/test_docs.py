@@ -119,12 +119,12 @@ def test_the_results_figure_is_built_from_the_committed_results_files(tmp_path):
   assert laptop["n"] == 3 and laptop["episodes"] == 500 and rows[0]["cards"] == ["CPU"]
   assert abs(laptop["mean"] - (275 + 239 + 244) / 1500) < 1e-9  # 50.5% in README.md and docs/laptop.md
   assert all(len(r["per_task"]) == 10 for r in rows)
-  # DIR:EVAL reads that eval folder, not eval_spatial: the EMA and the trained params of the same two runs
+  # DIR:EVAL reads that eval folder, not eval_spatial: the EMA and the trained params of the same three runs
   ema = next(r for r in rows if r["label"].endswith("(its EMA)"))
-  assert ema["rates"] == [232 / 500, 303 / 500]  # 53.5% ± 7.1 in README.md and docs/laptop.md
+  assert ema["rates"] == [232 / 500, 160 / 500, 303 / 500]  # 46.3% ± 11.7 in README.md and docs/laptop.md
   trained = next(r for r in rows if r["label"].endswith("(trained params)"))
-  assert trained["rates"] == [266 / 500, 244 / 500]  # 51.0% ± 2.2
-  assert abs(trained["summary"]["std"] - 0.022) < 1e-9
+  assert trained["rates"] == [266 / 500, 175 / 500, 244 / 500]  # 45.7% ± 7.8
+  assert abs(trained["summary"]["std"] - 0.0775342218) < 1e-9
   out = tmp_path / "fig.png"
   mod.figure(rows, str(out))
   assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
