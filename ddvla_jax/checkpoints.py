@@ -157,6 +157,24 @@ def data_fingerprint(source) -> Dict[str, Any]:
   return {"fingerprint": h.hexdigest()[:16], "episodes": len(source), "steps": steps}
 
 
+def params_digest(params) -> Optional[str]:
+  """'sha256:<16 hex>' of a params tree: every leaf's path, dtype, shape and bytes.
+
+  Evaluation results carry it so that a table comparing decoders on one checkpoint can
+  refuse rows that came from other weights (a retrained workdir that did not reproduce, EMA
+  vs trained params). None when a leaf is not fully on this process (multi-host shards).
+  """
+  h = hashlib.sha256()
+  for path, leaf in sorted(jax.tree_util.tree_flatten_with_path(params)[0],
+                           key=lambda pl: jax.tree_util.keystr(pl[0])):
+    if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
+      return None
+    x = np.ascontiguousarray(jax.device_get(leaf))
+    h.update(f"{jax.tree_util.keystr(path)}|{x.dtype}|{x.shape}\0".encode())
+    h.update(x.tobytes())
+  return "sha256:" + h.hexdigest()[:16]
+
+
 def _json_roundtrip(x):
   return json.loads(json.dumps(x, sort_keys=True, default=_json_default))
 

@@ -6,7 +6,8 @@
     python experiments/decode_ablations.py --workdir=DIR ... -- --weights=params   # extra eval flags after --
 
 A checkpoint trained with an EMA is evaluated through its EMA params unless `-- --weights=params`;
-the seeds of a row must agree (`evaluation.table.seed_summary` refuses a mix).
+the seeds of a row must agree (`evaluation.table.seed_summary` refuses a mix), and `--table` refuses
+files of different checkpoints (the results' `params_digest`; files from before 2026-12-22 have none).
 
 Every (group, setting, seed) is one `python -m ddvla_jax.eval` run with the setting's decoder
 flags and `--seed` (the decoding and rollout seed; the init states are always the seed-0
@@ -87,11 +88,22 @@ def run_all(args) -> int:
 
 def table_rows(out: str, groups: Sequence[str], perturbations: Sequence[str]):
   """[(group, setting, paper, summary or None)] from the files under `out`."""
-  rows = []
+  rows, digests = [], {}  # params digest -> the first file that has it
   for group, setting, _, paper in plan(groups, perturbations):
     d = os.path.join(out, group, setting)
     found = sorted(f for f in os.listdir(d) if f.startswith("seed") and f.endswith(".json")) if os.path.isdir(d) else []
-    res = [r for r in (load_valid(os.path.join(d, f)) for f in found) if r is not None]
+    res = []
+    for f in found:
+      r = load_valid(os.path.join(d, f))
+      if r is None:
+        continue
+      res.append(r)
+      if r.get("params_digest"):  # files from before 2026-12-22 have none
+        digests.setdefault(r["params_digest"], os.path.join(group, setting, f))
+    if len(digests) > 1:
+      raise ValueError(f"the results under {out} come from different checkpoints (params digests: "
+                       + ", ".join(f"{k} in {v}" for k, v in digests.items()) + "): a decoding ablation compares "
+                       "decoders on one checkpoint; move the other checkpoint's files to their own --out")
     summary = seed_summary(res) if res else None
     stats = [r["decode_stats"]["remasked_per_chunk"] for r in res if r.get("decode_stats")]
     if summary is not None and stats:

@@ -49,3 +49,13 @@ def run_module(module, *args, env=None, timeout=900, check=True):
   if check and proc.returncode != 0:
     raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
   return proc
+
+
+def frame_count(path) -> int:
+  """Frames of a video written by `video.write_video` (GIF, or mp4 through imageio's ffmpeg)."""
+  if str(path).endswith(".gif"):
+    from PIL import Image
+    with Image.open(path) as im:
+      return im.n_frames
+  import imageio.v2 as iio
+  return len(iio.mimread(str(path), memtest=False))

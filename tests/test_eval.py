@@ -5,7 +5,7 @@ import shutil
 
 import pytest
 
-from _fixtures import run_module
+from _fixtures import frame_count, run_module
 
 
 @pytest.fixture(scope="module")
@@ -42,15 +42,19 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
   assert r1["decoder"]["steps"] == 12 and r1["decoder"]["remask"] is True
   for key in ("seeds", "device", "date", "wall_time_s", "compile_time_s", "success_rate"):
     assert key in r1
+  # The results name the weights they came from (decode_ablations refuses a table of several).
+  from ddvla_jax import checkpoints
+  from ddvla_jax.policy import Policy
+  served = Policy.from_checkpoint(workdir, weights=r1["weights"]).params
+  assert r1["params_digest"] == checkpoints.params_digest(served), r1["params_digest"]
   # Each video is the scored episode: its outcome is the table's, and it stops where the episode did.
-  from PIL import Image
   videos = json.loads((out1 / "videos.json").read_text())
   assert [(v["task_id"], v["init_id"]) for v in videos] == [(0, 0), (3, 0)]
   by_task = {t["task_id"]: t["success_by_init"] for t in r1["tasks"]}
   for v in videos:
     assert v["success"] == bool(by_task[v["task_id"]][v["init_id"]]), v
     assert 1 <= v["frames"] == min(v["steps"], 8), v
-    assert Image.open(out1 / v["file"]).n_frames == v["frames"], v
+    assert frame_count(out1 / v["file"]) == v["frames"], v  # mp4 with the [video] extra, else GIF
 
 
 @pytest.mark.slow  # two evals (the second from the compile cache): ~40 s more than the test above

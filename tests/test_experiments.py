@@ -120,3 +120,20 @@ def test_action_heads_resume_and_table(tmp_path, monkeypatch):
   assert "| ar | 40.0 ± n/a (n=1, 10 ep) | 60.0 ± n/a (n=1, 10 ep) | 50.0 ± n/a (n=1) | 50.0-50.0 | 81.2 |" in table
   with pytest.raises(SystemExit):
     heads.main([f"--out={out}", "--heads=nope"])
+
+
+def test_table_refuses_rows_of_different_checkpoints(tmp_path):
+  # Decoding ablations compare decoders on one checkpoint: a row evaluated on another one (say, a
+  # retrained workdir that did not reproduce) must not enter the table silently.
+  out = str(tmp_path)
+  for setting, digest in (("eta0.5_kept", "sha256:aaaa"), ("eta0.25_kept", "sha256:aaaa"), ("off", None)):
+    path = abl.result_path(out, "remask", setting, 0)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    r = _result(0.5) if digest is None else {**_result(0.5), "params_digest": digest}  # None: a file from before
+    json.dump(r, open(path, "w"))
+  abl.main(["--table", f"--out={out}", "--groups=remask"])  # one digest (and an older file without one): fine
+  path = abl.result_path(out, "remask", "eta0.75_kept", 1)
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  json.dump({**_result(0.5), "params_digest": "sha256:bbbb"}, open(path, "w"))
+  with pytest.raises(ValueError, match="different checkpoints.*sha256:bbbb.*eta0.75_kept"):
+    abl.main(["--table", f"--out={out}", "--groups=remask"])

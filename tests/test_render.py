@@ -331,6 +331,20 @@ def test_write_video_gif_roundtrip_and_mp4_fallback(tmp_path, monkeypatch):
     video.write_video(str(tmp_path / "x.avi"), frames[:, 0])
 
 
+@pytest.mark.skipif(not video.mp4_available(), reason="no ffmpeg backend (pip install -e .[video])")
+def test_write_video_mp4_keeps_the_frames_and_their_size(tmp_path):
+  # yuv420p needs even sizes: an odd side is padded by one pixel, never rescaled to a
+  # multiple of 16 (imageio's default), which would stretch a 24 x 18 view to 32 x 32.
+  import imageio.v2 as iio
+  frames = np.zeros((7, 17, 24, 3), np.uint8)
+  frames[:, :, :12] = 255  # left half white
+  out = video.write_video(str(tmp_path / "ep.mp4"), frames, fps=10)
+  assert out.endswith("ep.mp4")
+  read = np.stack(iio.mimread(out, memtest=False))
+  assert read.shape == (7, 18, 24, 3)
+  assert read[:, :17, :11].min() > 200 and read[:, :17, 13:].max() < 60  # not stretched sideways
+
+
 def test_contact_sheet_layout_labels_and_png(tmp_path):
   imgs = [np.full((10, 20, 3), 40 * i, np.uint8) for i in range(5)]
   plain = video.contact_sheet(imgs, None, cols=3, pad=2)

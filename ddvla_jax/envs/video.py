@@ -79,12 +79,14 @@ def write_video(path: str, frames, fps: float = 20) -> str:
     if not mp4_available():
       _note_gif_fallback(path, gif, "no ffmpeg backend for imageio")
     else:
-      # yuv420p needs even sizes; pad by one pixel where needed.
+      # yuv420p needs even sizes; pad by one pixel where needed. macro_block_size=1: imageio
+      # would otherwise rescale every frame to a multiple of 16 (a 64 x 128 view pair is, a
+      # 24 x 18 one is stretched to 32 x 32).
       ph, pw = f.shape[1] % 2, f.shape[2] % 2
       if ph or pw:
         f = np.pad(f, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="edge")
       try:
-        iio.imwrite(path, f, fps=fps, codec="libx264")
+        iio.imwrite(path, f, fps=fps, codec="libx264", macro_block_size=1)
         return path
       except (OSError, RuntimeError, ValueError) as e:  # a backend without libx264 / an ffmpeg binary
         _note_gif_fallback(path, gif, f"mp4 writing failed ({type(e).__name__}: {str(e)[:80]})")

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags, logging
 
+from ddvla_jax import checkpoints
 from ddvla_jax.hardware import device_name
 from ddvla_jax.evaluation import DEFAULT_SEED
 from ddvla_jax.evaluation import flags as eval_flags
@@ -137,7 +138,8 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
             # chunks the codec could not decode (FAST; executed as its fallback): always 0 for the other heads
             "decode_failures": int(failures.sum()),
             "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))}, "decoder": decoder_info(policy),
-            "checkpoint_step": policy.step, "weights": policy.weights, "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
+            "checkpoint_step": policy.step, "weights": policy.weights,
+            "params_digest": checkpoints.params_digest(policy.params), "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
             "compile_time_s": compile_s, "date": datetime.date.today().isoformat()}
   if decode_stats:
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)

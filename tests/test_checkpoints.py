@@ -1,0 +1,28 @@
+"""checkpoints.params_digest: the identity of a params tree, so results can name the weights they came from."""
+import jax.numpy as jnp
+import numpy as np
+
+from ddvla_jax import checkpoints
+
+
+def _tree():
+  return {"llm": {"w": np.arange(6, dtype=np.float32).reshape(2, 3)}, "head": {"b": np.ones(3, np.float32)}}
+
+
+def test_params_digest_is_the_content_of_the_tree():
+  a = checkpoints.params_digest(_tree())
+  assert a.startswith("sha256:") and a == checkpoints.params_digest(_tree())
+  reordered = {"head": _tree()["head"], "llm": _tree()["llm"]}
+  assert checkpoints.params_digest(reordered) == a  # the paths, not the insertion order
+  assert checkpoints.params_digest(jax_tree := {k: {kk: jnp.asarray(vv) for kk, vv in v.items()}
+                                                for k, v in _tree().items()}) == a, jax_tree  # host or device
+  one_ulp = _tree()
+  one_ulp["llm"]["w"][1, 2] = np.nextafter(np.float32(5), np.float32(6))
+  assert checkpoints.params_digest(one_ulp) != a
+  as_bf16 = {k: {kk: vv.astype(jnp.bfloat16) for kk, vv in v.items()} for k, v in _tree().items()}
+  assert checkpoints.params_digest(as_bf16) != a  # same values, other dtype
+  renamed = {"llm": {"v": _tree()["llm"]["w"]}, "head": _tree()["head"]}
+  assert checkpoints.params_digest(renamed) != a  # same bytes under another name
+  reshaped = _tree()
+  reshaped["llm"]["w"] = reshaped["llm"]["w"].reshape(3, 2)
+  assert checkpoints.params_digest(reshaped) != a
