@@ -82,8 +82,15 @@ def run_all(args) -> int:
     if rc != 0 or load_valid(path) is None:
       failed += 1
       print(f"  failed (exit {rc}); rerun the script to retry it", flush=True)
-  write_table(args.out, args.groups, args.perturbations)
+  write_table(args.out, list(GROUPS), folder_perturbations(args.out, args.perturbations))
   return 1 if failed else 0
+
+
+def folder_perturbations(out: str, perturbations: Sequence[str]) -> List[str]:
+  """`perturbations` plus those of the OOD groups already under `out` (folders GROUP@PERTURBATION):
+  the table a run writes is the whole folder's, so a run of one group keeps the others' rows."""
+  found = sorted({d.split("@", 1)[1] for d in (os.listdir(out) if os.path.isdir(out) else []) if "@" in d})
+  return list(perturbations) + [p for p in found if p not in perturbations]
 
 
 def table_rows(out: str, groups: Sequence[str], perturbations: Sequence[str]):
@@ -146,7 +153,7 @@ def main(argv=None) -> int:
   p.add_argument("eval_args", nargs="*", help="extra flags for ddvla_jax.eval (after --)")
   args = p.parse_args(argv)
   if args.table:
-    write_table(args.out, args.groups, args.perturbations)
+    write_table(args.out, args.groups, folder_perturbations(args.out, args.perturbations))
     return 0
   if not args.workdir:
     p.error("--workdir is required unless --table")

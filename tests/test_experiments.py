@@ -52,6 +52,9 @@ def test_run_all_resumes_and_retries_broken_files(tmp_path, monkeypatch):
   broken = abl.result_path(out, "candidates", "noisy_ranking", 0)
   os.makedirs(os.path.dirname(broken))
   open(broken, "w").write("{not json")
+  other = abl.result_path(out, "order@lang", "random", 0)  # another group's (and perturbation's) earlier run
+  os.makedirs(os.path.dirname(other))
+  json.dump(_result(0.3), open(other, "w"))
   calls = []
 
   def fake_call(cmd):  # stands in for running `python -m ddvla_jax.eval`: writes the --out file
@@ -68,6 +71,9 @@ def test_run_all_resumes_and_retries_broken_files(tmp_path, monkeypatch):
   table = open(os.path.join(out, "ablations.md")).read()
   assert "| tempered | 50.0 ± 10.0 | 40.0-60.0 | 2 | 10 |  | goal |" in table
   assert "| noisy_ranking | 60.0 ± 0.0 |" in table
+  # The table is the folder's: a run of one group keeps the other groups' rows in it.
+  assert "## order@lang" in table and "| random | 30.0 ± n/a | 30.0-30.0 | 1 | 10 |" in table
+  assert "## remask" in table
 
 
 def test_table_reports_remasked_tokens_per_chunk(tmp_path):
