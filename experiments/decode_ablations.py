@@ -152,12 +152,15 @@ def main(argv=None) -> int:
   p.add_argument("--table", action="store_true", help="only rebuild ablations.md from the files")
   p.add_argument("eval_args", nargs="*", help="extra flags for ddvla_jax.eval (after --)")
   args = p.parse_args(argv)
-  if args.table:
-    write_table(args.out, args.groups, folder_perturbations(args.out, args.perturbations))
-    return 0
-  if not args.workdir:
-    p.error("--workdir is required unless --table")
-  return run_all(args)
+  try:
+    if args.table:
+      write_table(args.out, args.groups, folder_perturbations(args.out, args.perturbations))
+      return 0
+    if not args.workdir:
+      p.error("--workdir is required unless --table")
+    return run_all(args)
+  except ValueError as e:  # a folder that cannot make one table (mixed checkpoints or runs): one line, no traceback
+    raise SystemExit(f"error: {e}") from e
 
 
 if __name__ == "__main__":

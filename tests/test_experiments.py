@@ -141,5 +141,5 @@ def test_table_refuses_rows_of_different_checkpoints(tmp_path):
   path = abl.result_path(out, "remask", "eta0.75_kept", 1)
   os.makedirs(os.path.dirname(path), exist_ok=True)
   json.dump({**_result(0.5), "params_digest": "sha256:bbbb"}, open(path, "w"))
-  with pytest.raises(ValueError, match="different checkpoints.*sha256:bbbb.*eta0.75_kept"):
+  with pytest.raises(SystemExit, match="error: .*different checkpoints.*sha256:bbbb.*eta0.75_kept"):
     abl.main(["--table", f"--out={out}", "--groups=remask"])
