@@ -100,10 +100,11 @@ case "$PART" in
       # (env, not a prefix on `step`: a prefix would also change $OUT inside step and pack)
       # EMA 0.999 (EMA=0: none), and both the EMA and the trained params evaluated (WEIGHTS): the EMA
       # never changes the training, so each run is a paired comparison (mini, two seeds: +11.8 and -6.8 points, a tie).
+      # PREWARM_EVAL=1 (default here): the eval's rollout compiles in a second process while the model trains.
       # EVAL_STEPS="1000 2000 3000" KEEP=6: evaluate several checkpoints of the schedule (`small` overfits
       # 500 demos: 64.0% at step 2000, 50.6% at step 6000 of a longer schedule).
       step 570 $name env OUT="$sub" SEED="$seed" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
-        WEIGHTS="${WEIGHTS-ema params}" \
+        WEIGHTS="${WEIGHTS-ema params}" PREWARM_EVAL="${PREWARM_EVAL:-1}" PREWARM_TIMEOUT="${PREWARM_TIMEOUT:-300}" \
         TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 --config.train.keep=${KEEP:-3} --config.optim.ema_decay=${EMA:-0.999} ${TRAIN_ARGS:-}" \
         bash benchmarks/mjx_train_eval.sh
       tail -5 "$OUT/$name.log"

@@ -13,6 +13,9 @@
 # TRAIN_TIMEOUT / EVAL_TIMEOUT (seconds, 0 = none): a cut training run keeps its
 # checkpoints and the latest complete one is evaluated. EVAL=0: train only; TRAIN=0: evaluate the
 # workdir's latest checkpoint only (the two GPU calls on one held machine of docs/gpu_recipe.md).
+# PREWARM_EVAL=1: compile the eval's rollout in a second process while the model trains
+# (`eval --compile_only`, into the persistent compile cache; log in $OUT/prewarm_eval.log); the eval
+# then loads it. For GPU jobs (gpu_suite.sh sets it): on two CPU cores it only takes cores from training.
 # DIAGNOSE=1 (DIAGNOSE_TIMEOUT): then `python -m ddvla_jax.diagnose` into $OUT/heldout_$SUITE.json.
 # WEIGHTS="ema params" (with TRAIN_ARGS=--config.optim.ema_decay=...): one eval per choice of params,
 # into $OUT/eval_${SUITE}_<w> (the trained params are a run without EMA's: a paired comparison).
@@ -33,12 +36,30 @@ cmd="python3 -m ddvla_jax.train ${args[*]} ${TRAIN_ARGS:-}"
 echo "$cmd" > "$OUT/command.txt"
 echo "python3 -m ddvla_jax.eval --workdir=$WD --suite=$SUITE --out=$OUT/eval_$SUITE ${EVAL_ARGS:-}" >> "$OUT/command.txt"
 t0=$(date +%s)
+prewarm=""
 if [ "${TRAIN:-1}" != 0 ]; then
+  if [ "${PREWARM_EVAL:-0}" = 1 ]; then
+    # Compile the eval's rollout while the model trains (GPU jobs: ~110 s off a cold call). It needs
+    # only meta/, which train writes before its first step; the program goes to the persistent compile
+    # cache the eval below loads it from. No preallocation: the training holds most of the GPU memory.
+    trained=$(mktemp -u /tmp/train_done.XXXXXX)  # made when train exits: stop waiting for meta/
+    ( while [ ! -f "$WD/meta/policy.json" ] && [ ! -f "$trained" ]; do sleep 1; done
+      [ -f "$WD/meta/policy.json" ] || { echo "prewarm: train wrote no $WD/meta/policy.json; not compiled"; exit 0; }
+      # shellcheck disable=SC2086
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "${PREWARM_TIMEOUT:-0}" python3 -m ddvla_jax.eval --workdir="$WD" \
+        --suite="$SUITE" --compile_only ${EVAL_ARGS:-} > "$OUT/prewarm_eval.log" 2>&1 \
+        && echo "prewarm: $(tail -1 "$OUT/prewarm_eval.log")" || echo "prewarm exited with $? ($OUT/prewarm_eval.log)"
+    ) &
+    prewarm=$!
+  fi
   # shellcheck disable=SC2086
   timeout "$TRAIN_TIMEOUT" python3 -m ddvla_jax.train "${args[@]}" ${TRAIN_ARGS:-} \
     || echo "train exited with $? (124: cut at TRAIN_TIMEOUT=${TRAIN_TIMEOUT}s); evaluating the latest checkpoint"
 fi
 t1=$(date +%s)
+if [ -n "$prewarm" ]; then  # (also with EVAL=0: the cache it fills serves the next call's eval)
+  touch "$trained"; wait "$prewarm" || true; rm -f "$trained"
+fi
 if [ "${EVAL:-1}" != 0 ]; then
   for st in ${EVAL_STEPS:-latest}; do
     for w in ${WEIGHTS:-auto}; do

@@ -138,7 +138,7 @@ def run_one(name: str, per_device_batch: int, args, mesh, peak) -> dict:
   losses = []
 
   def one(st):
-    st, metrics = exe(st, data, rng)
+    st, metrics = exe(st, data, rng, *step.codec_args)  # the codec is an argument of the program
     losses.append(metrics["loss"])
     return st
 

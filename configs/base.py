@@ -143,6 +143,9 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.train.save_every = 1000
   c.train.keep = 3
   c.train.async_checkpoints = True
+  # A first start that must make its MJX demos builds the train state and compiles the first step
+  # meanwhile, in a thread (ddvla_jax/train_startup.py): auto = on accelerators only | on | off.
+  c.train.build_during_demos = "auto"
 
   for key, value in _PRESETS[preset].items():
     section, name = key.split(".")

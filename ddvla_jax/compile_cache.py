@@ -41,3 +41,21 @@ def use(directory: str) -> Optional[str]:
     return None
   jax.config.update("jax_compilation_cache_dir", d)
   return d
+
+
+_HITS = []  # [count] once the listener is registered
+
+
+def hits() -> int:
+  """How many compiles of this process so far were loaded from the persistent cache (jax's
+  '/jax/compilation_cache/cache_hits' event); read it before and after a compile to tell
+  whether that program came from the cache. The first call registers the listener."""
+  if not _HITS:
+    from jax import monitoring
+    _HITS.append(0)
+
+    def listen(event, **_):
+      if event == "/jax/compilation_cache/cache_hits":
+        _HITS[0] += 1
+    monitoring.register_event_listener(listen)
+  return _HITS[0]

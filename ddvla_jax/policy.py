@@ -393,9 +393,25 @@ class Policy:
     step = max(steps) if step is None else int(step)
     if weights == "auto":
       weights = "ema" if step in steps and ckpt.has_ema(step) else "params"
-    abstract = jax.eval_shape(lambda: nn.unbox(vla_lib.init_params(spec.model, jax.random.key(0))))
-    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
-    params, _, _ = ckpt.restore(step, abstract, item="ema_params" if weights == "ema" else "params")
+    params, _, _ = ckpt.restore(step, _abstract_params(spec), item="ema_params" if weights == "ema" else "params")
     ckpt.close()
     return cls.from_spec(spec, params, text_tok, step=step, weights=weights, **overrides)
+
+  @classmethod
+  def stand_in(cls, workdir: str, **overrides) -> "Policy":
+    """The workdir's policy with zero params of its checkpoints' shapes, from `meta/` alone (which
+    a training run writes before its first step). Params are arguments of every compiled program,
+    never constants, so its programs are the trained policy's: compiling them with the persistent
+    cache on (`eval --compile_only`) lets the eval that follows load them instead of compiling."""
+    from ddvla_jax import checkpoints
+    spec = PolicySpec.load(workdir)
+    params = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype, device=x.sharding), _abstract_params(spec))
+    return cls.from_spec(spec, params, checkpoints.load_text_tokenizer(workdir), **overrides)
+
+
+def _abstract_params(spec: PolicySpec):
+  """Shapes, dtypes and the single-device sharding of the params a checkpoint of `spec` holds
+  (what `Policy.from_checkpoint` restores into and `Policy.stand_in` fills with zeros)."""
+  abstract = jax.eval_shape(lambda: nn.unbox(vla_lib.init_params(spec.model, jax.random.key(0))))
+  sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)

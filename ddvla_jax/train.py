@@ -20,6 +20,7 @@ fix exit 2 with one line, a run stopped by the NaN guard exits 3
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -38,6 +39,7 @@ import ml_collections
 import numpy as np
 
 from ddvla_jax import checkpoints, compile_cache, decoding, sharding, text, train_step as ts
+from ddvla_jax.data.spec import ACTION_DIM
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.policy_spec import PolicySpec, codec_for_objective
 from ddvla_jax.tokenizer import ActionTokenizer, ContinuousActions, codec_from_dict
@@ -394,6 +396,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   opt_cfg = ts.OptimizerConfig(**{**cfg.optim.to_dict(), "total_steps": cfg.optim.total_steps})
 
   # Data and everything derived from it (stats, tokenizers, prompt table).
+  early = _start_early_build(cfg, workdir, mesh, opt_cfg, objective)
   data_path = resolve_data(cfg)
   clock.append(("data", time.perf_counter()))
   from ddvla_jax.data import pipeline
@@ -452,28 +455,16 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
                   "token_frequency.json": _token_frequency(source, bins).tolist()},
         text_tokenizer=text_tok)
 
-  # Params, optimizer and their shardings.
+  # Params, optimizer and their shardings (made during the demos when they could be: train_startup.py).
   clock.append(("stats, tokenizers, meta", time.perf_counter()))
-  model = vla_lib.VLA(model_config)
   rng = jax.random.key(cfg.seed)
-  init_params = None
-  if cfg.model.init_from:
-    def init_params(abstract, param_sh):
-      # Random init first (what the checkpoint lacks stays random), then the loaded weights.
-      params = jax.device_get(ts.init_sharded_params(model_config, rng, param_sh))
-      if cfg.model.init_from.endswith(".gguf"):  # a llama.cpp LLM (e.g. SmolLM2 for the smol preset)
-        from ddvla_jax.weights import gguf
-        loaded, report = gguf.load_vla_from_gguf(cfg.model.init_from, model_config, params)
-      else:
-        from ddvla_jax.weights import openvla
-        loaded, report = openvla.load_openvla(cfg.model.init_from, model_config, params)
-      logging.info("initialized from %s; not in the checkpoint (kept random): %s", cfg.model.init_from, report)
-      return loaded
-  trainable = None
-  if cfg.model.freeze_vision:
-    trainable = lambda p: {k: jax.tree_util.tree_map(lambda _: not k.startswith("tower_"), v) for k, v in p.items()}
-  state, state_sh = ts.create_train_state(model_config, opt_cfg, mesh, rng, init_params=init_params,
-                                          trainable=trainable)
+  built = early.take(model_config) if early is not None else None
+  if built is None:
+    state, state_sh = _build_state(cfg, model_config, mesh, opt_cfg)
+    step_fn = _make_step(model_config, action_tok, objective, opt_cfg, state_sh)
+  else:
+    state, state_sh, step_fn = built
+    step_fn = dataclasses.replace(step_fn, codec_args=(jax.device_put(action_tok, state_sh.step),))
   rep = state_sh.step
   params, opt_state, param_sh, opt_sh = state.params, state.opt_state, state_sh.params, state_sh.opt_state
 
@@ -498,9 +489,6 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   if jax.process_index() == 0:
     _trim_metrics(workdir, step0)
 
-  schedule = ts.lr_schedule(opt_cfg)
-  step_fn = ts.make_train_step(ts.vla_apply_fn(model), action_tok, objective, schedule,
-                               out_shardings=(state_sh, rep))
   augment_fn = None
   if cfg.data.augment:
     from ddvla_jax.data.augment import augment
@@ -572,6 +560,71 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
     if writer is not None:
       writer.close()
   return last
+
+
+def _build_state(cfg, model_config, mesh, opt_cfg):
+  """(state, state shardings) of a first start: the random init of `cfg.seed` (or the
+  `model.init_from` weights on it), `model.freeze_vision` applied (ts.create_train_state)."""
+  rng = jax.random.key(cfg.seed)
+  init_params = None
+  if cfg.model.init_from:
+    def init_params(abstract, param_sh):
+      # Random init first (what the checkpoint lacks stays random), then the loaded weights.
+      params = jax.device_get(ts.init_sharded_params(model_config, rng, param_sh))
+      if cfg.model.init_from.endswith(".gguf"):  # a llama.cpp LLM (e.g. SmolLM2 for the smol preset)
+        from ddvla_jax.weights import gguf
+        loaded, report = gguf.load_vla_from_gguf(cfg.model.init_from, model_config, params)
+      else:
+        from ddvla_jax.weights import openvla
+        loaded, report = openvla.load_openvla(cfg.model.init_from, model_config, params)
+      logging.info("initialized from %s; not in the checkpoint (kept random): %s", cfg.model.init_from, report)
+      return loaded
+  trainable = None
+  if cfg.model.freeze_vision:
+    trainable = lambda p: {k: jax.tree_util.tree_map(lambda _: not k.startswith("tower_"), v) for k, v in p.items()}
+  return ts.create_train_state(model_config, opt_cfg, mesh, rng, init_params=init_params, trainable=trainable)
+
+
+def _make_step(model_config, codec, objective, opt_cfg, state_sh) -> ts.BoundStep:
+  rep = state_sh.step
+  return ts.make_train_step(ts.vla_apply_fn(vla_lib.VLA(model_config)), codec, objective, ts.lr_schedule(opt_cfg),
+                            codec_sharding=rep, out_shardings=(state_sh, rep))
+
+
+def _start_early_build(cfg, workdir: str, mesh, opt_cfg, objective):
+  """The train state and the first step's compile in a thread while the MJX demos are made
+  (train_startup.py), or None: only a first start (no meta/) that must generate its demos, with
+  a codec that needs no data to shape it (not FAST) and no pretrained init; `train.build_during_demos`
+  "auto" (the default) does it on accelerators only, where it saves ~130 s of a cold start
+  (on a 2-core CPU both would share the same cores), "on" / "off" always / never."""
+  mode = str(cfg.train.get("build_during_demos", "auto"))
+  if mode not in ("auto", "on", "off"):
+    raise TrainingError(f"train.build_during_demos={mode!r} is not one of ('auto', 'on', 'off')")
+  if mode == "off" or (mode == "auto" and jax.default_backend() == "cpu"):
+    return None
+  if (cfg.data.source != "mjx" or cfg.model.init_from or jax.process_count() > 1
+      or codec_for_objective(cfg.objective.objective) == "fast"
+      or os.path.isdir(os.path.join(workdir, checkpoints.META_DIR))):
+    return None
+  out = _mjx_demo_dir(cfg, _demo_seed(cfg))
+  # Both demo caches (RLDS, and the in-memory runs' npz) are trusted only with their COMPLETE marker.
+  if os.path.exists(os.path.join(out + "_npz" if cfg.data.get("in_memory", False) else out, "COMPLETE")):
+    return None  # cached demos: nothing to overlap
+  from ddvla_jax import train_startup
+  from ddvla_jax.envs import generate, tasks
+  instructions = [t.instruction for s in generate.suite_names(cfg.data.suite) for t in tasks.get_suite(s).tasks]
+  # Stand-in bounds: the codec's arrays are arguments of the step, so only their shapes matter.
+  codec = build_action_codec(cfg, ActionTokenizer.from_stats(-np.ones(ACTION_DIM), np.ones(ACTION_DIM)), None,
+                             workdir, False)
+  model_config = build_model_config(cfg, _build_text_tokenizer(cfg, instructions), instructions, codec)
+
+  def build():
+    state, state_sh = _build_state(cfg, model_config, mesh, opt_cfg)
+    step_fn = _make_step(model_config, codec, objective, opt_cfg, state_sh)
+    spec = train_startup.batch_spec(cfg.train.batch_size, model_config, codec)
+    step_fn.lower(state, train_startup.abstract_batch(spec, mesh), jax.random.key(0)).compile()
+    return state, state_sh, step_fn
+  return train_startup.EarlyBuild(model_config, build)
 
 
 def _startup_line(clock) -> str:

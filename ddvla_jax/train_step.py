@@ -372,12 +372,42 @@ def train_step(state: TrainState, batch: Dict[str, jax.Array], rng: jax.Array, *
   return state.replace(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema), metrics
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class BoundStep:
+  """A jitted `(state, batch, rng, *codec_args)` step called and lowered as `(state, batch, rng)`.
+
+  `codec_args` is `(codec,)` when the codec is a pytree of arrays (the K-bin tokenizer, the
+  continuous head's bounds): its normalization bounds are then arguments of the compiled program
+  instead of constants in it, so the program depends on the data's shapes but not on its
+  statistics (a compile cache made on one demo set serves another). FAST's fitted BPE is not a
+  pytree and stays closed over (`codec_args == ()`). A compiled executable from `lower(...)`
+  takes `(state, batch, rng, *codec_args)`.
+  """
+  jitted: Callable
+  codec_args: tuple
+
+  def __call__(self, state, batch, rng):
+    return self.jitted(state, batch, rng, *self.codec_args)
+
+  def lower(self, state, batch, rng):
+    return self.jitted.lower(state, batch, rng, *self.codec_args)
+
+
 def make_train_step(apply_fn: ApplyFn, tokenizer: ActionTokenizer, cfg: ObjectiveConfig,
-                    schedule: optax.Schedule | None = None, **jit_kwargs):
-  """`train_step` jitted with the state donated (extra kwargs go to `jax.jit`)."""
+                    schedule: optax.Schedule | None = None, codec_sharding=None, **jit_kwargs) -> BoundStep:
+  """`train_step` jitted with the state donated (extra kwargs go to `jax.jit`), the codec an
+  argument of the program where it can be (`BoundStep`), placed once with `codec_sharding`
+  (e.g. the mesh's replicated sharding) rather than sent from the host at every step."""
+  leaves = jax.tree_util.tree_leaves(tokenizer)
+  if leaves and all(isinstance(x, (np.ndarray, jax.Array)) for x in leaves):
+    if codec_sharding is not None:
+      tokenizer = jax.device_put(tokenizer, codec_sharding)
+    fn = lambda state, batch, rng, tok: train_step(state, batch, rng, apply_fn=apply_fn, tokenizer=tok, cfg=cfg,
+                                                   schedule=schedule)
+    return BoundStep(jax.jit(fn, donate_argnums=(0,), **jit_kwargs), (tokenizer,))
   fn = lambda state, batch, rng: train_step(state, batch, rng, apply_fn=apply_fn,
                                            tokenizer=tokenizer, cfg=cfg, schedule=schedule)
-  return jax.jit(fn, donate_argnums=(0,), **jit_kwargs)
+  return BoundStep(jax.jit(fn, donate_argnums=(0,), **jit_kwargs), ())
 
 
 def vla_apply_fn(model) -> ApplyFn:

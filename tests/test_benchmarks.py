@@ -500,6 +500,51 @@ def test_mjx_train_eval_evaluates_each_choice_of_params_into_its_own_folder(tmp_
       ("eval_spatial_step2000_ema", "2000"), ("eval_spatial_step2000_params", "2000")], evals
 
 
+def test_gpu_suite_compiles_the_eval_while_the_model_trains(tmp_path):
+  """PREWARM_EVAL=1 (gpu_suite's default): once train has written meta/, a second process runs
+  `eval --compile_only` with the eval's own flags while training goes on, and the evals start only
+  after it; with PREWARM_EVAL=0, or when train writes no meta/, no such process runs."""
+  import shutil
+  import subprocess
+  (tmp_path / "benchmarks").mkdir()
+  shutil.copy(os.path.join(ROOT, "benchmarks", "mjx_train_eval.sh"), tmp_path / "benchmarks")
+  shim, log = tmp_path / "bin", tmp_path / "calls.txt"
+  shim.mkdir()
+  # A train that writes meta/ at its start, trains for 2 s and logs when it ends.
+  (shim / "python3").write_text(f"""#!/bin/bash
+case "$*" in
+  *ddvla_jax.train*) wd=$(printf '%s\\n' "$@" | sed -n 's/^--workdir=//p'); mkdir -p "$wd/meta"
+    touch "$wd/meta/policy.json"; echo '{{"step": 1, "loss": 1.0}}' > "$wd/metrics.jsonl"; sleep 2
+    echo "train ended" >> {log} ;;
+  *) echo "$*" >> {log} ;;
+esac
+""")
+  (shim / "python3").chmod(0o755)
+
+  def run(**extra):
+    log.unlink(missing_ok=True)
+    env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"),
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jaxcache"), WD=str(tmp_path / "wd"), WEIGHTS="ema params",
+               EVAL_ARGS="--tasks=0", **extra)
+    r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_suite.sh"), "train_eval"], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return log.read_text().splitlines()
+
+  calls = run()
+  prewarm = [i for i, c in enumerate(calls) if "--compile_only" in c]
+  evals = [i for i, c in enumerate(calls) if c.startswith("-m ddvla_jax.eval") and "--compile_only" not in c]
+  assert len(prewarm) == 1 and len(evals) == 2, calls
+  # during training (before it ended), with the eval's workdir, suite and flags; the evals after it
+  assert prewarm[0] < calls.index("train ended") < evals[0], calls
+  c = calls[prewarm[0]]
+  assert f"--workdir={tmp_path}/wd " in c and "--suite=spatial" in c and c.endswith("--tasks=0"), c
+  assert not any("--compile_only" in c for c in run(PREWARM_EVAL="0"))
+  shutil.rmtree(tmp_path / "wd")
+  (shim / "python3").write_text(f'#!/bin/sh\necho "$*" >> {log}\n')  # a train that writes no meta/
+  assert not any("--compile_only" in c for c in run())
+
+
 def test_gpu_suite_bundles_its_files_and_carries_the_compile_cache(tmp_path):
   """The device returns at most 8 files of $OUT: the parts' files come back packed in one
   results.tgz, and the compile cache in jaxcache-<card>.tgz, which a later job on the same card

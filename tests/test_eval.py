@@ -55,6 +55,17 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
     assert v["success"] == bool(by_task[v["task_id"]][v["init_id"]]), v
     assert 1 <= v["frames"] == min(v["steps"], 8), v
     assert frame_count(out1 / v["file"]) == v["frames"], v  # mp4 with the [video] extra, else GIF
+  # --compile_only from meta/ alone (a training run before its first step): the stand-in policy's
+  # rollout is the program this eval compiled (params are arguments), so it loads from the cache
+  # (which is what lets a GPU job compile the eval while it trains). Run after the eval, not before,
+  # so that the test pays for no extra cold compile; a cache key is the same in either order.
+  early = tmp_path / "early"
+  shutil.copytree(workdir / "meta", early / "meta")
+  p = run_module("ddvla_jax.eval", f"--workdir={early}", *EVAL_ARGS, f"--out={tmp_path / 'r2'}", "--nofigure",
+                 "--video", "--videos_per_task=1", "--compile_only", env=env_vars)
+  assert "compiled the spatial rollout" in p.stdout and "from the compile cache" in p.stdout, p.stdout[-800:]
+  assert not (tmp_path / "r2").exists() and sorted(os.listdir(early)) == ["meta"]  # nothing written
+  assert r1["compile_cache_hit"] in (True, False)  # the results say whether their rollout came from the cache
 
 
 @pytest.mark.slow  # two evals (the second from the compile cache): ~40 s more than the test above
@@ -130,3 +141,9 @@ def test_eval_bad_input(workdir, tmp_path, capsys):
   shutil.copytree(workdir, broken)
   shutil.rmtree(broken / "checkpoints")
   assert "checkpoints" in _cli_error(capsys, f"--workdir={broken}", "--suite=spatial", *small)
+  # --compile_only needs meta/ (written at a training run's start) and the persistent cache it fills.
+  err = _cli_error(capsys, f"--workdir={empty}", "--suite=spatial", "--compile_only", *small)
+  assert "--compile_only needs" in err and "policy.json" in err, err
+  import jax
+  assert not jax.config.jax_compilation_cache_dir  # tests run with DDVLA_COMPILE_CACHE=off (conftest.py)
+  assert "persistent compile cache" in _cli_error(capsys, f"--workdir={workdir}", "--compile_only", *small)

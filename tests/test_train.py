@@ -203,6 +203,47 @@ def test_default_mjx_data_path_generates_caches_and_trains(tmp_path, jax_cache_e
   assert os.stat(demo_dir / "COMPLETE").st_mtime_ns == stamp  # reused, not regenerated
 
 
+def test_the_early_batch_spec_is_the_real_batch(tiny_dataset):
+  """train_startup.batch_spec (what the step is compiled for during the demos) has the shapes and
+  dtypes of the batch the training loop feeds it: a drift would silently cost the saved compile."""
+  sys.path.insert(0, str(REPO))
+  from configs import libero
+  from ddvla_jax import text, train_startup
+  from ddvla_jax import train as train_lib
+  from ddvla_jax.data import pipeline
+  from ddvla_jax.tokenizer import ActionTokenizer
+  cfg = libero.get_config("tiny")
+  it = pipeline.make_iterator(str(tiny_dataset), horizon=cfg.model.horizon, batch_size=4, image_size=32, seed=0)
+  codec = ActionTokenizer.from_stats(it.stats["action"]["q01"], it.stats["action"]["q99"])
+  tok = train_lib._build_text_tokenizer(cfg, it.instructions)
+  model_config = train_lib.build_model_config(cfg, tok, it.instructions, codec)
+  ids, valid = text.encode_prompts(tok, it.instructions, model_config.max_prompt_len,
+                                   template=cfg.model.prompt_template)
+  real = train_lib._device_batch(next(it), ids, valid, model_config.num_views, codec)
+  spec = train_startup.batch_spec(4, model_config, codec)
+  assert {k: (np.shape(v), np.asarray(v).dtype) for k, v in real.items()} == {
+      k: (x.shape, x.dtype) for k, x in spec.items()}
+
+
+@pytest.mark.slow
+def test_building_the_state_during_the_demos_trains_the_same_run(tmp_path, jax_cache_env):
+  """train.build_during_demos=on: a first start that makes its MJX demos builds the train state
+  and compiles the step in a thread meanwhile, and trains exactly the run it would have without
+  (the same losses, bitwise, as a run on the same demos with it off)."""
+  cache = tmp_path / "demos"
+  args = [f"--config={REPO}/configs/mjx.py:tiny", "--config.data.episodes_per_task=1",
+          f"--config.data.cache_dir={cache}", "--config.train.steps=4", "--config.train.save_every=4",
+          "--config.train.log_every=1"]
+  p = run_module(TRAIN, *args, f"--workdir={tmp_path / 'on'}", "--config.train.build_during_demos=on",
+                 env=jax_cache_env)
+  assert "train state and first step built during the demos" in p.stderr, p.stderr[-2000:]
+  p = run_module(TRAIN, *args, f"--workdir={tmp_path / 'off'}", "--config.train.build_during_demos=off",
+                 env=jax_cache_env)
+  assert "during the demos" not in p.stderr
+  losses = lambda wd: [(m["step"], m["loss"], m["grad_norm"]) for m in _metrics(wd)]
+  assert len(losses(tmp_path / "on")) == 4 and losses(tmp_path / "on") == losses(tmp_path / "off")
+
+
 def test_prompt_length_is_derived_from_the_data_and_never_cuts_a_training_prompt():
   """`model.max_prompt_len=0` sizes the prompt to the longest templated
   training instruction (+ headroom): tiny's fixed 24 once cut every spatial

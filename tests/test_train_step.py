@@ -182,3 +182,22 @@ def test_ema_params_follow_the_warmed_up_recurrence_and_are_absent_when_off():
   np.testing.assert_allclose(np.asarray(ema_state.ema_params["table"]), ref, rtol=1e-5, atol=1e-6)
   assert not np.allclose(ref, np.asarray(state.params["table"]))  # the EMA lags the params
   assert float(ts.ema_rate(0.999, 0)) == pytest.approx(0.1) and float(ts.ema_rate(0.999, 10 ** 6)) == pytest.approx(0.999)
+
+
+def test_the_compiled_step_does_not_depend_on_the_action_statistics():
+  """The K-bin codec is an argument of the train step's program, not constants in it: two demo sets
+  with other q01/q99 lower to the same program (a compile cache made on one serves the other), and
+  the step computes what its codec says (other bounds, other targets, another loss)."""
+  cfg, model, tok, state, _ = _setup()
+  prompts, actions = _task()
+  batch = _batch(prompts, actions, np.arange(NUM_TASKS))
+  other = ActionTokenizer.from_stats(-2 * np.ones(7), 0.5 * np.ones(7))
+  schedule = ts.lr_schedule(ts.OptimizerConfig(learning_rate=3e-3, warmup_steps=20, total_steps=200))
+  make = lambda codec: ts.make_train_step(ts.vla_apply_fn(model), codec, ts.ObjectiveConfig(), schedule)
+  step_a, step_b = make(tok), make(other)
+  assert step_a.codec_args == (tok,) and step_b.codec_args == (other,)
+  rng = jax.random.key(0)
+  assert step_a.lower(state, batch, rng).as_text() == step_b.lower(state, batch, rng).as_text()
+  fresh = lambda: jax.tree_util.tree_map(jnp.array, state)  # the step donates its state
+  loss = lambda step: float(step(fresh(), batch, rng)[1]["loss"])
+  assert loss(step_a) == loss(make(tok)) != loss(step_b)

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags, logging
 
-from ddvla_jax import checkpoints
+from ddvla_jax import checkpoints, compile_cache
 from ddvla_jax.hardware import device_name
 from ddvla_jax.evaluation import DEFAULT_SEED
 from ddvla_jax.evaluation import flags as eval_flags
@@ -40,6 +40,10 @@ from ddvla_jax.evaluation.table import format_table
 _PERTURBATION = flags.DEFINE_string("perturbation", None, "OOD perturbation of the MJX suite: lang | vision | "
                                     "layout, or a '+'-join (docs/mjx_envs.md).")
 _FIGURE = flags.DEFINE_bool("figure", True, "Write the decoding-order figure.")
+_COMPILE_ONLY = flags.DEFINE_bool("compile_only", False, "Compile the rollout and exit, from the workdir's meta/ "
+                                  "alone (a training run writes it before its first step): with the persistent "
+                                  "compile cache on, the eval that follows with the same flags loads the program "
+                                  "instead of compiling it, so the compile can overlap the training.")
 _DECODE_STATS = flags.DEFINE_bool("decode_stats", False, "Also decode the first chunk of every episode once "
                                   "more with the trace and report re-masked tokens per chunk (results "
                                   "'decode_stats'; one extra compile).")
@@ -51,8 +55,11 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                    replan: Optional[int] = None, max_steps: Optional[int] = None, image_size: Optional[int] = None,
                    out_dir: Optional[str] = None, video: bool = False, videos_per_task: int = 2,
                    figure: bool = True, token_freq: Optional[np.ndarray] = None,
-                   decode_stats: bool = False, progress: bool = True) -> Dict[str, Any]:
+                   decode_stats: bool = False, progress: bool = True, compile_only: bool = False) -> Dict[str, Any]:
   """Runs every (task, init state) of `suite` in one batch; returns the results dict.
+
+  compile_only: compile the rollout and return {"suite", "compile_time_s", "compile_cache_hit"}
+  without running it (the results' `compile_cache_hit` says whether a program came from the cache).
 
   decode_stats: add `result["decode_stats"]` (`_decode_stats`).
   progress: a bar over the control steps of the batched rollout (episodes done / succeeded).
@@ -100,6 +107,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   key = (id(env), tuple(instructions), replan, max_steps, tids_d.shape, str(getattr(tids_d, "sharding", "")), film)
   steps = int(max_steps)
   t0 = time.perf_counter()
+  cache_hit = False
   if key not in cache:
     # The compiled rollout reports to whichever bar is current (one compile serves every call).
     holder = {"bar": None}
@@ -113,9 +121,14 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     run = jax.jit(lambda p, pr, r, t, i: envs.rollout(env, policy.policy_fn(prompt=pr, params=p, with_status=True),
                                                      r, t, i, chunk=policy.horizon, replan=replan,
                                                      max_steps=max_steps, film=film, progress=report))
-    cache[key] = (run.lower(policy.params, prompt, rng, tids_d, iids_d).compile(), holder)
+    lowered = run.lower(policy.params, prompt, rng, tids_d, iids_d)
+    hits0 = compile_cache.hits()  # around compile() alone: exactly the rollout program
+    cache[key] = (lowered.compile(), holder)
+    cache_hit = compile_cache.hits() > hits0
   compiled, holder = cache[key]
   compile_s = time.perf_counter() - t0
+  if compile_only:
+    return {"suite": suite, "compile_time_s": compile_s, "compile_cache_hit": cache_hit}
   t0 = time.perf_counter()
   from tqdm import tqdm
   with tqdm(total=steps, desc=f"eval {suite}", unit="step", disable=not progress or jax.process_index() != 0,
@@ -140,7 +153,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
             "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))}, "decoder": decoder_info(policy),
             "checkpoint_step": policy.step, "weights": policy.weights,
             "params_digest": checkpoints.params_digest(policy.params), "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
-            "compile_time_s": compile_s, "date": datetime.date.today().isoformat()}
+            "compile_time_s": compile_s, "compile_cache_hit": cache_hit, "date": datetime.date.today().isoformat()}
   if decode_stats:
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
   if out_dir:  # the folder is made only for what is written into it (videos, figure)
@@ -219,6 +232,8 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
     if s not in SUITES:
       raise EvalError(f"unknown suite {s!r}; known: {SUITES} or 'all'")
   task_ids = eval_flags.parse_task_ids(eval_flags.TASKS.value)
+  if _COMPILE_ONLY.value:
+    return _compile_only(workdir, suites, task_ids)
   policy = CheckpointPolicy(workdir, eval_flags.STEP.value, tuple(eval_flags.decode_overrides().items()),
                             eval_flags.WEIGHTS.value)()
   freq = None
@@ -245,6 +260,30 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
     path = results_lib.write_results(os.path.join(out_root, f"all_step{policy.step}.json"), summary)
     print(f"mean success {100 * summary['success_rate']:.1f}% -> {path}")
   return results
+
+
+def _compile_only(workdir: str, suites, task_ids) -> Dict[str, Any]:
+  """`--compile_only`: the rollout of each suite compiled for the stand-in policy (meta/ alone)
+  into the persistent cache; prints one line per suite and returns {suite: compile info}."""
+  if not os.path.exists(checkpoints.meta_path(workdir, "policy.json")):
+    raise EvalError(f"--compile_only needs {checkpoints.meta_path(workdir, 'policy.json')}, which a training "
+                    "run writes before its first step; start the training first")
+  if not jax.config.jax_compilation_cache_dir:
+    raise EvalError("--compile_only fills the persistent compile cache, which is off here "
+                    "(DDVLA_COMPILE_CACHE=off); turn it on or drop --compile_only")
+  policy = CheckpointPolicy(workdir, decode=tuple(eval_flags.decode_overrides().items()), stand_in=True)()
+  infos = {}
+  for s in suites:
+    # The eval's own flags: filming, tasks, episode counts and replanning change the program
+    # (filming needs an out_dir; nothing is written when compiling only).
+    infos[s] = evaluate_suite(policy, s, perturbation=_PERTURBATION.value, task_ids=task_ids,
+                              episodes_per_task=eval_flags.EPISODES.value, replan=eval_flags.REPLAN.value,
+                              max_steps=eval_flags.MAX_STEPS.value, out_dir=workdir if eval_flags.VIDEO.value else None,
+                              video=eval_flags.VIDEO.value,
+                              videos_per_task=eval_flags.VIDEOS_PER_TASK.value, compile_only=True)
+    print(f"compiled the {s} rollout in {infos[s]['compile_time_s']:.1f} s "
+          f"({'from' if infos[s]['compile_cache_hit'] else 'into'} the compile cache {jax.config.jax_compilation_cache_dir})")
+  return infos
 
 
 def cli_main(argv: Sequence[str]) -> None:

@@ -188,10 +188,14 @@ class CheckpointPolicy:
   step: Optional[int] = None
   decode: tuple = ()  # ((field, value), ...) for Policy.with_decoding
   weights: str = "auto"  # Policy.from_checkpoint's: auto | ema | params
+  stand_in: bool = False  # Policy.stand_in: zero params from meta/ alone (eval --compile_only)
 
   def __call__(self):
     from ddvla_jax.policy import Policy
-    policy = Policy.from_checkpoint(self.workdir, step=self.step, weights=self.weights)
+    if self.stand_in:
+      policy = Policy.stand_in(self.workdir)
+    else:
+      policy = Policy.from_checkpoint(self.workdir, step=self.step, weights=self.weights)
     if not self.decode:
       return policy
     known = [f.name for f in dataclasses.fields(policy.decode_config)] + ["decoder"]
