@@ -20,7 +20,7 @@ whichever comes first; the whole run after `--max_s`.
 
   python benchmarks/serve_load.py --out benchmarks/results/serve_load_tiny_cpu.json
   python benchmarks/serve_load.py --preset small --clients 1,8,32 --requests 50 \\
-      --out benchmarks/results/serve_load_small_h100.json          # on a GPU box
+      --out benchmarks/results/serve_load_small_h200.json          # on a GPU box (name the card)
   python benchmarks/serve_load.py --soak_s 600 --clients 2 --requests 20 --out /tmp/soak.json
 """
 from __future__ import annotations
@@ -40,6 +40,11 @@ import urllib.request
 from typing import Dict, List
 
 import numpy as np
+
+# The server subprocess and this process (in-process latency) share one GPU: with JAX's default
+# preallocation of 75% of its memory the second one finds too little and XLA logs a page of
+# failed allocations (seen on an H200). Set before anything below imports jax.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 from ddvla_jax import benchmarking as bench
 from ddvla_jax import hardware
@@ -165,6 +170,13 @@ def run_level(port: int, n: int, m: int, size: int, timeout_s: float) -> dict:
           "server_mean_ms": {k: statistics.fmean(v) for k, v in timing.items() if v}}
 
 
+def server_env() -> Dict[str, str]:
+  """The server subprocess's environment: unbuffered (its 'serving ...' line is read live) and,
+  like this process, no GPU memory preallocation (the two share the card)."""
+  return dict(os.environ, PYTHONUNBUFFERED="1",
+              XLA_PYTHON_CLIENT_PREALLOCATE=os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "false"))
+
+
 def in_process_latency(workdir: str, size: int, repeats: int) -> dict:
   import jax
   from ddvla_jax.policy import Policy
@@ -257,7 +269,7 @@ def main(argv=None) -> int:
   from ddvla_jax.policy import Policy
   cfg = Policy.from_checkpoint(workdir).config
   size = cfg.image_size
-  env = dict(os.environ, PYTHONUNBUFFERED="1")
+  env = server_env()
   proc = subprocess.Popen([sys.executable, "-m", "ddvla_jax.serve", f"--workdir={workdir}", "--port=0",
                            f"--buckets={args.buckets}", f"--max_wait_ms={args.max_wait_ms}", "--log_level=WARNING"],
                           cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, text=True)

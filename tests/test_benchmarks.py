@@ -609,3 +609,23 @@ def test_scripts_use_the_installed_library_not_sys_path():
     text = open(os.path.join(ROOT, "benchmarks", name)).read()
     assert "sys.path" not in text and "from benchmarks" not in text, name
     assert "DEVICE_SPECS" not in text and "json.dump(" not in text, name  # hardware.py / bench.write_report
+
+
+def test_serve_load_tiny_report(tmp_path, monkeypatch):
+  """One level (1 client x 3 requests) against a real server subprocess on random `tiny`
+  params: a complete report, no errors, every request in a batch; the server and this
+  process never preallocate the GPU they share (the user's own setting is kept)."""
+  serve_load = _script("serve_load")
+  monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+  assert serve_load.server_env()["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+  monkeypatch.setenv("XLA_PYTHON_CLIENT_PREALLOCATE", "true")
+  assert serve_load.server_env()["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
+  monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE")
+  out = tmp_path / "serve.json"
+  assert serve_load.main(["--out", str(out), "--clients", "1", "--requests", "3", "--buckets", "1",
+                          "--infer_repeats", "2", "--max_s", "300"]) == 0
+  report = json.loads(out.read_text())
+  (level,) = report["levels"]
+  assert level["n"] == 3 and level["errors"] == 0 and level["batch_size_histogram"] == {"1": 3}
+  assert _positive(level["p50_ms"]) and _positive(report["in_process_policy_infer_b1"]["p50_ms"])
+  assert _positive(report["server_compile_s"]) and "cut_short" not in report
