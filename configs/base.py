@@ -90,6 +90,9 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   # FFN / width and query / KV-head ratios; random init only (a pretrained LLM has its own shape).
   c.model.llm_width = 0
   c.model.llm_layers = 0
+  # The towers' patch embedding: "patch" (one strided conv, what pretrained towers have) or "conv"
+  # (a 3x3 stride-2 conv stack, ddvla_jax/models/vit.py ConvStem; random init only).
+  c.model.vision_stem = "patch"
 
   c.objective = ml_collections.ConfigDict()
   c.objective.objective = objective

@@ -40,6 +40,7 @@ import numpy as np
 
 from ddvla_jax import checkpoints, compile_cache, decoding, sharding, text, train_step as ts
 from ddvla_jax.data.spec import ACTION_DIM
+from ddvla_jax.models import vit as vit_lib
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.policy_spec import PolicySpec, codec_for_objective
 from ddvla_jax.tokenizer import ActionTokenizer, ContinuousActions, codec_from_dict
@@ -237,7 +238,15 @@ def build_model_config(cfg, text_tokenizer, instructions, codec=None) -> vla_lib
       raise TrainingError(f"text tokenizer has {text_tokenizer.vocab_size} ids but the pretrained LLM only {vocab}")
     vocab = int(math.ceil(text_tokenizer.vocab_size / 64) * 64)
   llm = _resized_llm(base.llm, m).replace(vocab_size=vocab, dtype=dtype, remat=m.remat, scan_layers=m.scan_layers)
-  vision = tuple(v.replace(dtype=m.dtype, remat=m.remat) for v in base.vision)
+  stem = str(m.get("vision_stem", "patch"))
+  if stem not in vit_lib.STEMS:
+    raise TrainingError(f"model.vision_stem={stem!r} is not one of {vit_lib.STEMS}")
+  if stem != "patch" and m.init_from:
+    raise TrainingError(f"model.vision_stem={stem!r} has no pretrained weights; drop model.init_from or use 'patch'")
+  try:
+    vision = tuple(v.replace(dtype=m.dtype, remat=m.remat, stem=stem) for v in base.vision)
+  except ValueError as e:  # e.g. a conv stem on a patch size that is not a power of 2
+    raise TrainingError(f"model.vision_stem={stem!r}: {e}") from None
   return base.replace(llm=llm, vision=vision, num_views=m.num_views, horizon=m.horizon,
                       proprio_dim=8 if m.proprio else 0, film=m.film,
                       attention=ts.model_attention(cfg.objective.objective, m.attention),

@@ -308,6 +308,37 @@ def test_llm_width_and_layers_resize_the_preset_keeping_its_head_size_and_ratios
     train_lib.build_model_config(cfg, tok, instructions)
 
 
+def test_vision_stem_sets_every_tower_and_refuses_what_cannot_be_built():
+  """`model.vision_stem` (a laptop-recipe lever, docs/laptop.md) reaches every tower of the
+  preset; an unknown stem, a conv stem on a patch size that is not a power of 2, and a conv
+  stem with a pretrained init are refused with the field named."""
+  sys.path.insert(0, str(REPO))
+  from configs import mjx
+  from ddvla_jax import text
+  from ddvla_jax import train as train_lib
+  from ddvla_jax.train import TrainingError
+  instructions = ["pick up the bowl"]
+  cfg = mjx.get_config("mini")
+  tok = text.BuiltinTextTokenizer.build_for_prompts(instructions, template=cfg.model.prompt_template)
+  assert [v.stem for v in train_lib.build_model_config(cfg, tok, instructions).vision] == ["patch"]
+  cfg.model.vision_stem = "conv"
+  assert {v.stem for v in train_lib.build_model_config(cfg, tok, instructions).vision} == {"conv"}
+  small = mjx.get_config("small")
+  small.model.vision_stem = "conv"
+  assert [v.stem for v in train_lib.build_model_config(small, tok, instructions).vision] == ["conv", "conv"]
+  cfg.model.vision_stem = "resnet"
+  with pytest.raises(TrainingError, match="model.vision_stem='resnet' is not one of"):
+    train_lib.build_model_config(cfg, tok, instructions)
+  cfg.model.vision_stem = "conv"
+  cfg.model.init_from = "/some/openvla"
+  with pytest.raises(TrainingError, match="has no pretrained weights"):
+    train_lib.build_model_config(cfg, tok, instructions)
+  seven = mjx.get_config("openvla_7b")  # patch 14
+  seven.model.vision_stem = "conv"
+  with pytest.raises(TrainingError, match="power of 2"):
+    train_lib.build_model_config(seven, tok, instructions)
+
+
 def test_mjx_and_libero_configs_share_one_base_and_differ_only_in_their_data():
   """configs/mjx.py (MJX suite demos) and configs/libero.py (LIBERO RLDS) on configs/base.py:
   every preset and objective, one prompt template source, no dead data keys."""

@@ -79,6 +79,36 @@ def test_param_logical_axes():
   assert spec["pos_embed"] == (None, "embed")
 
 
+def test_conv_stem_keeps_the_token_grid_and_each_row_its_own():
+  """stem='conv': log2(patch) stride-2 convs, then a 1x1 conv to d, give the patch stem's token
+  grid; GroupNorm keeps a row's features independent of its batch mates; the config checks
+  the stem; the importers refuse it (no checkpoint has one)."""
+  cfg = vit.mini(stem="conv")
+  assert vit.conv_stem_widths(cfg) == (32, 32, 48, 96)
+  assert vit.conv_stem_widths(vit.tiny(stem="conv")) == (32, 32, 32)  # d 32, patch 8
+  x = _pixels(3, 64)
+  params = vit.ViT(cfg).init(jax.random.key(0), jnp.asarray(x))["params"]
+  flat = common.flatten(jax.tree_util.tree_map(np.shape, params))
+  assert flat["stem/conv_0/kernel"] == (3, 3, 3, 32) and flat["stem/conv_3/kernel"] == (3, 3, 48, 96)
+  assert flat["patch_embed/kernel"] == (1, 1, 96, 96) and flat["pos_embed"] == (16, 96)
+  out = _apply(cfg, params, x)
+  assert out.shape == (3, 16, 96) and np.isfinite(out).all()
+  np.testing.assert_allclose(_apply(cfg, params, x[1:2]), out[1:2], rtol=1e-5, atol=1e-5)
+  # each token sees its own patch: changing one 16x16 patch of the image changes that token most
+  y = x.copy()
+  y[:, 48:, 48:] += 1.0
+  delta = np.abs(_apply(cfg, params, y) - out).mean(axis=(0, 2))
+  assert delta.argmax() == 15, delta
+  with pytest.raises(ValueError, match="stem='bogus'"):
+    vit.mini(stem="bogus")
+  with pytest.raises(ValueError, match="patch_size must be a power of 2"):
+    vit.tiny(stem="conv", image_size=28, patch_size=14)
+  with pytest.raises(common.WeightImportError, match="stem='conv' has no pretrained weights"):
+    wvit.convert(_random_state(wvit.source_shapes(vit.tiny(), "hf")), vit.tiny(stem="conv"), "hf")
+  with pytest.raises(common.WeightImportError, match="stem='conv' has no pretrained weights"):
+    wvit.convert(_random_state(wvit.source_shapes(vit.tiny(), "timm")), vit.tiny(stem="conv"), "timm")
+
+
 def test_preprocess():
   img = np.array([[[[0, 255, 128]]]], np.uint8)
   s = np.asarray(vit.preprocess(img, "siglip"))

@@ -48,6 +48,7 @@ from ddvla_jax._config_io import check_keys
 
 KINDS = ("siglip", "dinov2")
 MLP_ACTS = ("gelu", "gelu_tanh")
+STEMS = ("patch", "conv")
 
 # Per-channel normalization of [0, 1] pixels (SigLIP: 0.5/0.5; DINOv2: ImageNet).
 PIXEL_MEAN = {"siglip": (0.5, 0.5, 0.5), "dinov2": (0.485, 0.456, 0.406)}
@@ -66,6 +67,10 @@ class ViTConfig:
   remat: rematerialize each block in the backward pass.
   scan_layers: stack the blocks under one `blocks` subtree and `nn.scan` them.
   attention_impl: passed to `jax.nn.dot_product_attention` (None | 'xla' | 'cudnn').
+  stem: 'patch' (one patch_size x patch_size strided conv: SigLIP's and DINOv2's, what the
+    importers load) | 'conv' (log2(patch_size) 3x3 stride-2 convs with GroupNorm + ReLU, then a
+    1x1 conv to d: the same token grid; an early-convolution stem, Xiao et al. 2021, for towers
+    trained from scratch on little data; no pretrained weights exist for it).
   """
   kind: str = "siglip"
   image_size: int = 224
@@ -87,12 +92,18 @@ class ViTConfig:
   remat: bool = False
   scan_layers: bool = False
   attention_impl: str | None = None
+  stem: str = "patch"
 
   def __post_init__(self):
     if self.kind not in KINDS:
       raise ValueError(f"ViTConfig.kind={self.kind!r}; expected one of {KINDS}")
     if self.mlp_act not in MLP_ACTS:
       raise ValueError(f"ViTConfig.mlp_act={self.mlp_act!r}; expected one of {MLP_ACTS}")
+    if self.stem not in STEMS:
+      raise ValueError(f"ViTConfig.stem={self.stem!r}; expected one of {STEMS}")
+    if self.stem == "conv" and (self.patch_size < 2 or self.patch_size & (self.patch_size - 1)):
+      raise ValueError(f"ViTConfig.stem='conv' halves the image per conv, so patch_size must be a power of 2 "
+                       f">= 2; got {self.patch_size}")
     if self.patch_size <= 0 or self.image_size % self.patch_size:
       raise ValueError(f"ViTConfig.image_size={self.image_size} must be a positive multiple of "
                        f"patch_size={self.patch_size}")
@@ -301,6 +312,33 @@ class Block(nn.Module):
     return (x, None) if cfg.scan_layers else x
 
 
+def conv_stem_widths(cfg: ViTConfig) -> tuple[int, ...]:
+  """Output channels of the conv stem's log2(patch_size) convs: doubling up to d at the last
+  one, at least 32 (and a multiple of 8, for 8 GroupNorm groups): d 96, patch 16 -> (32, 32, 48, 96)."""
+  n = cfg.patch_size.bit_length() - 1
+  return tuple(max(32, -(-(cfg.hidden_size >> (n - 1 - i)) // 8) * 8) for i in range(n))
+
+
+class ConvStem(nn.Module):
+  """pixels `[B, S, S, 3]` -> `[B, S / patch_size, S / patch_size, C]` through 3x3 stride-2 convs,
+  each followed by GroupNorm (8 groups: statistics per image, so a row never depends on its
+  batch mates) and ReLU; C = the last of `conv_stem_widths`."""
+  config: ViTConfig
+
+  @nn.compact
+  def __call__(self, x):
+    cfg = self.config
+    dt, pdt = jnp.dtype(cfg.dtype), jnp.dtype(cfg.param_dtype)
+    for i, width in enumerate(conv_stem_widths(cfg)):
+      x = nn.Conv(width, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)), use_bias=False, dtype=dt,
+                  param_dtype=pdt, kernel_init=_part(nn.initializers.he_normal(), (None, None, None, None)),
+                  name=f"conv_{i}")(x)
+      x = nn.GroupNorm(num_groups=8, epsilon=cfg.layer_norm_eps, dtype=jnp.float32, param_dtype=pdt,
+                       scale_init=_part(_ONES, (None,)), bias_init=_part(_ZEROS, (None,)), name=f"norm_{i}")(x)
+      x = jax.nn.relu(x).astype(dt)
+    return x
+
+
 class ViT(nn.Module):
   """pixels `[B, H, W, 3]` float32 (see `preprocess`) -> patch features `[B, N, d]` of the
   chosen layer (row-major patch order; CLS/register tokens dropped)."""
@@ -316,10 +354,15 @@ class ViT(nn.Module):
                        f"{tuple(pixels.shape)} (resize images to image_size={cfg.image_size} first)")
     b, d = pixels.shape[0], cfg.hidden_size
 
-    x = nn.Conv(d, (cfg.patch_size, cfg.patch_size), strides=(cfg.patch_size, cfg.patch_size),
-                padding="VALID", dtype=dt, param_dtype=pdt,
+    x = pixels.astype(dt)
+    if cfg.stem == "conv":
+      x = ConvStem(cfg, name="stem")(x)  # [B, grid, grid, C]
+      window = (1, 1)
+    else:
+      window = (cfg.patch_size, cfg.patch_size)
+    x = nn.Conv(d, window, strides=window, padding="VALID", dtype=dt, param_dtype=pdt,
                 kernel_init=_part(_DENSE_INIT, (None, None, None, "embed")),
-                bias_init=_part(_ZEROS, ("embed",)), name="patch_embed")(pixels.astype(dt))
+                bias_init=_part(_ZEROS, ("embed",)), name="patch_embed")(x)
     x = x.reshape(b, cfg.num_patches, d)
     pos = self.param("pos_embed", _part(nn.initializers.normal(0.02), (None, "embed")), (cfg.num_patches, d), pdt)
     x = x + pos.astype(dt)

@@ -286,6 +286,12 @@ def _hf_plan(c: ViTConfig, p: str, state) -> Tuple[_Plan, dict]:
   return plan, names
 
 
+def _check_stem(c: ViTConfig) -> None:
+  if c.stem != "patch":  # SigLIP / DINOv2 checkpoints have one patch conv: nothing to load a conv stem from
+    raise common.WeightImportError(f"ViTConfig.stem={c.stem!r} has no pretrained weights (checkpoints hold the 'patch' "
+                            f"stem); use stem='patch' to import, or train this tower from scratch")
+
+
 def hf_to_flax(state: Mapping[str, np.ndarray], config: ViTConfig, prefix: str = "",
                antialias: Optional[bool] = None) -> dict:
   """HF `SiglipVisionModel` / `Dinov2Model` / `Dinov2WithRegistersModel` state dict -> our
@@ -296,6 +302,7 @@ def hf_to_flax(state: Mapping[str, np.ndarray], config: ViTConfig, prefix: str =
   Raises one `WeightImportError` listing every missing/unexpected/mis-shaped name.
   """
   c = config
+  _check_stem(c)
   plan, names = _hf_plan(c, prefix, state)
   sd = _select(state, plan, what=f"HF {c.kind} state dict")
   if antialias is None:
@@ -363,6 +370,7 @@ def timm_to_flax(state: Mapping[str, np.ndarray], config: ViTConfig, prefix: str
   if the table's grid differs from the config's (timm resamples with antialias).
   """
   c = config
+  _check_stem(c)
   plan, names = _timm_plan(c, prefix, state)
   sd = _select(state, plan, what=f"timm {c.kind} state dict")
   rows = names["cls_rows"]
