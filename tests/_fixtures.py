@@ -40,6 +40,23 @@ def write_tiny_dataset(root, **kw):
   return rlds.write_episodes(str(root), tiny_episodes(**kw), name="tiny_libero", image_size=kw.get("size", 32))
 
 
+def train_metrics(workdir):
+  """The rows of a training run's metrics.jsonl, in order."""
+  import json
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    return [json.loads(l) for l in f]
+
+
+def checkpoint_params(workdir, step):
+  """The trained params of checkpoint `step` of a workdir (no EMA, no optimizer state)."""
+  import orbax.checkpoint as ocp
+  from ddvla_jax import checkpoints
+  ckpt = checkpoints.Checkpointer(str(workdir), read_only=True)
+  item = ckpt.manager.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
+  ckpt.close()
+  return item["params"]
+
+
 def run_module(module, *args, env=None, timeout=900, check=True):
   """Runs `python -m module args` with a shared persistent compilation cache."""
   full_env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1", **(env or {}))

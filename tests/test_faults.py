@@ -19,7 +19,7 @@ import warnings
 import numpy as np
 import pytest
 
-from _fixtures import REPO, run_module, write_tiny_dataset
+from _fixtures import REPO, checkpoint_params, run_module, train_metrics, write_tiny_dataset
 
 TRAIN = "ddvla_jax.train"
 FAULTY = os.path.join(REPO, "tests", "_faulty_train.py")
@@ -69,20 +69,6 @@ def _copy(base, tmp_path, name="wd"):
 
 def _steps(wd):
   return sorted(int(n) for n in os.listdir(wd / "checkpoints") if n.isdigit())
-
-
-def _metrics(wd):
-  with open(wd / "metrics.jsonl") as f:
-    return [json.loads(l) for l in f]
-
-
-def _params(wd, step):
-  import orbax.checkpoint as ocp
-  from ddvla_jax import checkpoints
-  ckpt = checkpoints.Checkpointer(str(wd), read_only=True)
-  item = ckpt.manager.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
-  ckpt.close()
-  return item["params"]
 
 
 def _assert_same_params(a, b):
@@ -162,9 +148,9 @@ def test_a_non_finite_update_is_never_saved_nor_lets_keep_drop_the_last_good_ste
                                      "--config.train.async_checkpoints=False"), cache_env)
   _one_line_error(p, "step 6", "non-finite", "not saved", "step 4", code=3)
   assert _steps(wd) == [4]
-  assert _all_finite(_params(wd, 4))
+  assert _all_finite(checkpoint_params(wd, 4))
   # 4. the stopped run kept its metrics history, appended as logged
-  assert [m["step"] for m in _metrics(wd)] == [2, 4, 6]
+  assert [m["step"] for m in train_metrics(wd)] == [2, 4, 6]
 
 
 # ------------------------------------------------- 2. workdir identity on resume
@@ -239,16 +225,16 @@ def test_metrics_survive_a_kill_and_a_resume_logs_each_step_once(base, tmp_path,
   p = _faulty("kill", 7, args, cache_env)
   assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
   assert _steps(wd) == [4]
-  assert [m["step"] for m in _metrics(wd)] == [2, 4, 6]  # kept through the kill
+  assert [m["step"] for m in train_metrics(wd)] == [2, 4, 6]  # kept through the kill
   p = run_module(TRAIN, *args, env=cache_env)
   # The resumed start says where its start-up time went (restore included) before it trains on.
   assert re.search(r"start-up \d+ s: data [\d.]+ s, stats, tokenizers, meta [\d.]+ s, train state \+ restore "
                    r"[\d.]+ s, first step \(compile\) [\d.]+ s", p.stderr), p.stderr[-2000:]
-  m = _metrics(wd)
+  m = train_metrics(wd)
   assert [x["step"] for x in m] == [2, 4, 6, 8]
-  ref = {x["step"]: x for x in _metrics(base["wd"])}
+  ref = {x["step"]: x for x in train_metrics(base["wd"])}
   assert [x["loss"] for x in m] == [ref[s]["loss"] for s in (2, 4, 6, 8)]
-  _assert_same_params(_params(base["wd"], 8), _params(wd, 8))
+  _assert_same_params(checkpoint_params(base["wd"], 8), checkpoint_params(wd, 8))
 
 
 # ---------------------------------------------- 5. a corrupt latest checkpoint
@@ -337,8 +323,8 @@ def test_step_and_fallback_resume_from_an_earlier_step_and_match_the_reference(b
   (moved,) = os.listdir(wd / "checkpoints_discarded")
   assert os.listdir(wd / "checkpoints_discarded" / moved) == ["16"]  # kept, not deleted
   assert _steps(wd) == [8, 12, 16]
-  _assert_same_params(_params(base["wd"], 16), _params(wd, 16))
-  assert [m["step"] for m in _metrics(wd)] == [m["step"] for m in _metrics(base["wd"])]
+  _assert_same_params(checkpoint_params(base["wd"], 16), checkpoint_params(wd, 16))
+  assert [m["step"] for m in train_metrics(wd)] == [m["step"] for m in train_metrics(base["wd"])]
 
 
 # -------------------------------------------------------- 6. one-line errors
@@ -486,7 +472,7 @@ def test_random_kills_resume_to_the_reference_params_and_metrics(base, tmp_path,
   assert "killed" in outcomes, why  # else it tested nothing
   assert all(o in ("killed", "exit 0") for o in outcomes), why
   run_module(TRAIN, *args, env=cache_env)
-  _assert_same_params(_params(base["wd"], 16), _params(wd, 16))
-  ref, got = _metrics(base["wd"]), _metrics(wd)
+  _assert_same_params(checkpoint_params(base["wd"], 16), checkpoint_params(wd, 16))
+  ref, got = train_metrics(base["wd"]), train_metrics(wd)
   assert [m["step"] for m in got] == [m["step"] for m in ref], why
   assert [m["loss"] for m in got] == [m["loss"] for m in ref], why

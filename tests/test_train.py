@@ -13,30 +13,18 @@ import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
 
-from _fixtures import REPO, run_module
+from _fixtures import REPO, checkpoint_params, run_module, train_metrics
 
 TRAIN = "ddvla_jax.train"
 
 
-def _metrics(workdir):
-  with open(os.path.join(workdir, "metrics.jsonl")) as f:
-    return [json.loads(l) for l in f]
-
-
-def _final_params(workdir, step):
-  import orbax.checkpoint as ocp
-  from ddvla_jax import checkpoints
-  ckpt = checkpoints.Checkpointer(str(workdir), read_only=True)
-  item = ckpt.manager.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
-  ckpt.close()
-  return item["params"]
 
 
 def test_cli_trains_checkpoints_and_loss_goes_down(tiny_run, tmp_path, tiny_args, jax_cache_env):
   """The shared tiny run (tests/conftest.py: 16 steps, a checkpoint every 4, keep 3). Rerunning a
   finished run trains nothing more: test_faults.py's meta-written-once test checks that."""
   wd = tiny_run["wd"]
-  m = _metrics(wd)
+  m = train_metrics(wd)
   assert [r["step"] for r in m] == list(range(2, 17, 2))
   assert m[-1]["loss"] < m[0]["loss"] - 0.5  # measured: 5.52 -> 4.42
   for k in ("masked_token_accuracy", "lr", "grad_norm", "samples_per_s"):
@@ -73,7 +61,7 @@ def test_kill_and_resume_matches_uninterrupted_run(tiny_run, tmp_path, tiny_args
   steps = sorted(int(n) for n in os.listdir(wd / "checkpoints") if n.isdigit())
   assert steps and steps[-1] < 16, f"the run finished before it was killed: {steps}"
   run_module(TRAIN, *args, env=jax_cache_env)
-  a, b = _final_params(tiny_run["wd"], 16), _final_params(wd, 16)
+  a, b = checkpoint_params(tiny_run["wd"], 16), checkpoint_params(wd, 16)
   for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b)):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
 
@@ -197,7 +185,7 @@ def test_default_mjx_data_path_generates_caches_and_trains(tmp_path, jax_cache_e
   run_module(TRAIN, *args, env=jax_cache_env)
   (demo_dir,) = [d for d in cache.iterdir() if d.is_dir()]
   assert (demo_dir / "COMPLETE").exists()
-  assert _metrics(wd)[-1]["step"] == 4
+  assert train_metrics(wd)[-1]["step"] == 4
   stamp = os.stat(demo_dir / "COMPLETE").st_mtime_ns
   run_module(TRAIN, *args[:1], f"--workdir={tmp_path / 'wd2'}", *args[2:], env=jax_cache_env)
   assert os.stat(demo_dir / "COMPLETE").st_mtime_ns == stamp  # reused, not regenerated
@@ -240,7 +228,7 @@ def test_building_the_state_during_the_demos_trains_the_same_run(tmp_path, jax_c
   p = run_module(TRAIN, *args, f"--workdir={tmp_path / 'off'}", "--config.train.build_during_demos=off",
                  env=jax_cache_env)
   assert "during the demos" not in p.stderr
-  losses = lambda wd: [(m["step"], m["loss"], m["grad_norm"]) for m in _metrics(wd)]
+  losses = lambda wd: [(m["step"], m["loss"], m["grad_norm"]) for m in train_metrics(wd)]
   assert len(losses(tmp_path / "on")) == 4 and losses(tmp_path / "on") == losses(tmp_path / "off")
 
 
@@ -440,7 +428,7 @@ def test_ema_is_saved_resumed_and_served_by_default(tiny_run, tmp_path, tiny_arg
   ckpt.close()
   ema, raw = Policy.from_checkpoint(str(wd)), Policy.from_checkpoint(str(wd), weights="params")
   assert (ema.weights, raw.weights, ema.step) == ("ema", "params", 24)
-  assert np.array_equal(jax.tree_util.tree_leaves(raw.params)[0], jax.tree_util.tree_leaves(_final_params(wd, 24))[0])
+  assert np.array_equal(jax.tree_util.tree_leaves(raw.params)[0], jax.tree_util.tree_leaves(checkpoint_params(wd, 24))[0])
   diff = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
           for a, b in zip(jax.tree_util.tree_leaves(ema.params), jax.tree_util.tree_leaves(raw.params))]
   assert max(diff) > 0  # 8 EMA updates lag the params
