@@ -135,7 +135,50 @@ def write_table(out: str, groups: Sequence[str], perturbations: Sequence[str]) -
       remasked = f"{s['remasked_per_chunk']:.2f}" if "remasked_per_chunk" in s else ""
       lines.append(f"| {setting} | {format_mean_spread(s)} | {100 * s['min']:.1f}-{100 * s['max']:.1f} | {s['n']} | "
                    f"{s['episodes']} | {remasked} | {s['suite']} | {s['device']} | {paper_s} |")
+  steps_figure(out)
   return write_markdown(out, "ablations.md", lines)
+
+
+def steps_figure(out: str):
+  """OUT/steps.png, the speed-quality view of the steps group from its files: success (each seed a dot,
+  mean ± std) and the eval's rollout wall time against T. The wall time includes the environment,
+  which costs the same at every T, so only its growth is the decoder's; the card is named on the
+  axis. Returns the path, or None (no file written) when no steps row has a results file."""
+  points = []  # (T, [rates], [wall s], device)
+  for setting, _, _ in GROUPS["steps"]:
+    d = os.path.join(out, "steps", setting)
+    res = [r for f in (sorted(os.listdir(d)) if os.path.isdir(d) else []) if f.startswith("seed")
+           and f.endswith(".json") for r in [load_valid(os.path.join(d, f))] if r is not None]
+    if res:
+      points.append((int(setting[1:]), [100 * r["success_rate"] for r in res], [r["wall_time_s"] for r in res],
+                     res[0]["device"], res[0]["episodes"]))
+  if not points:
+    return None
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  import numpy as np
+  fig, ax = plt.subplots(figsize=(6.4, 4))
+  ts = [p[0] for p in points]
+  for t, rates, *_ in points:
+    ax.scatter([t] * len(rates), rates, color="tab:blue", alpha=0.5, s=14)
+  ax.errorbar(ts, [np.mean(p[1]) for p in points], yerr=[np.std(p[1]) for p in points], color="tab:blue",
+              marker="o", capsize=3, label="success (mean ± std over seeds)")
+  ax.set_xscale("log", base=2)
+  ax.set_xticks(ts, [str(t) for t in ts])
+  ax.set_xlabel("decoding steps T")
+  ax.set_ylabel(f"success, % ({points[0][4]} episodes per seed)", color="tab:blue")
+  ax2 = ax.twinx()
+  ax2.plot(ts, [np.mean(p[2]) for p in points], color="tab:orange", marker="s", label="rollout wall")
+  devices = sorted({p[3] for p in points})
+  ax2.set_ylabel(f"eval rollout wall, s (incl. the env; {', '.join(devices)})", color="tab:orange")
+  ax2.set_ylim(bottom=0)
+  ax.set_title("decoding steps: success and cost (experiments/decode_ablations.py)", fontsize=9)
+  fig.tight_layout()
+  path = os.path.join(out, "steps.png")
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
+  return path
 
 
 def main(argv=None) -> int:

@@ -143,3 +143,17 @@ def test_table_refuses_rows_of_different_checkpoints(tmp_path):
   json.dump({**_result(0.5), "params_digest": "sha256:bbbb"}, open(path, "w"))
   with pytest.raises(SystemExit, match="error: .*different checkpoints.*sha256:bbbb.*eta0.75_kept"):
     abl.main(["--table", f"--out={out}", "--groups=remask"])
+
+
+def test_steps_figure_from_the_steps_files_only(tmp_path):
+  out = str(tmp_path / "out")
+  assert abl.steps_figure(out) is None  # no steps files: no figure
+  for t, rate in ((1, 0.3), (4, 0.5), (12, 0.6)):
+    for seed in (0, 1):
+      path = abl.result_path(out, "steps", f"T{t}", seed)
+      os.makedirs(os.path.dirname(path), exist_ok=True)
+      json.dump({**_result(rate), "wall_time_s": 10.0 * t}, open(path, "w"))
+  abl.write_table(out, list(abl.GROUPS), [])
+  with open(os.path.join(out, "steps.png"), "rb") as f:
+    assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+  assert "| T4 | 50.0 ± 0.0 |" in open(os.path.join(out, "ablations.md")).read()
