@@ -140,18 +140,18 @@ def write_table(out: str, groups: Sequence[str], perturbations: Sequence[str]) -
 
 
 def steps_figure(out: str):
-  """OUT/steps.png, the speed-quality view of the steps group from its files: success (each seed a dot,
-  mean ± std) and the eval's rollout wall time against T. The wall time includes the environment,
-  which costs the same at every T, so only its growth is the decoder's; the card is named on the
-  axis. Returns the path, or None (no file written) when no steps row has a results file."""
-  points = []  # (T, [rates], [wall s], device)
+  """OUT/steps.png from the steps group's files: success against T (each seed a dot, mean ± std), the
+  quality half of the paper's speed-quality figure. The speed half (chunks/s) is not drawn from these
+  files: an eval's wall time includes the environment and whatever else shares the machine, so it
+  comes from `benchmarks/decode_latency.py` on the card instead. Returns the path, or None (no file
+  written) when no steps row has a results file."""
+  points = []  # (T, [rates %], device, episodes per seed)
   for setting, _, _ in GROUPS["steps"]:
     d = os.path.join(out, "steps", setting)
     res = [r for f in (sorted(os.listdir(d)) if os.path.isdir(d) else []) if f.startswith("seed")
            and f.endswith(".json") for r in [load_valid(os.path.join(d, f))] if r is not None]
     if res:
-      points.append((int(setting[1:]), [100 * r["success_rate"] for r in res], [r["wall_time_s"] for r in res],
-                     res[0]["device"], res[0]["episodes"]))
+      points.append((int(setting[1:]), [100 * r["success_rate"] for r in res], res[0]["device"], res[0]["episodes"]))
   if not points:
     return None
   import matplotlib
@@ -162,18 +162,20 @@ def steps_figure(out: str):
   ts = [p[0] for p in points]
   for t, rates, *_ in points:
     ax.scatter([t] * len(rates), rates, color="tab:blue", alpha=0.5, s=14)
-  ax.errorbar(ts, [np.mean(p[1]) for p in points], yerr=[np.std(p[1]) for p in points], color="tab:blue",
-              marker="o", capsize=3, label="success (mean ± std over seeds)")
+  seeds = sorted({len(p[1]) for p in points})
+  means = np.array([np.mean(p[1]) for p in points])
+  ax.errorbar(ts, means, yerr=[np.std(p[1]) for p in points], color="tab:blue", marker="o", capsize=3,
+              label="mean ± std over seeds")
+  # The episodes' own noise: one binomial standard error of each mean (all its seeds' episodes together).
+  se = np.array([100 * np.sqrt(m / 100 * (1 - m / 100) / (p[3] * len(p[1]))) for m, p in zip(means, points)])
+  ax.fill_between(ts, means - se, means + se, color="tab:blue", alpha=0.15, label="± 1 binomial standard error")
+  ax.legend(fontsize=8, loc="lower right")
   ax.set_xscale("log", base=2)
   ax.set_xticks(ts, [str(t) for t in ts])
-  ax.set_xlabel("decoding steps T")
-  ax.set_ylabel(f"success, % ({points[0][4]} episodes per seed)", color="tab:blue")
-  ax2 = ax.twinx()
-  ax2.plot(ts, [np.mean(p[2]) for p in points], color="tab:orange", marker="s", label="rollout wall")
-  devices = sorted({p[3] for p in points})
-  ax2.set_ylabel(f"eval rollout wall, s (incl. the env; {', '.join(devices)})", color="tab:orange")
-  ax2.set_ylim(bottom=0)
-  ax.set_title("decoding steps: success and cost (experiments/decode_ablations.py)", fontsize=9)
+  ax.set_xlabel("decoding steps T (LLM passes over the action block per chunk)")
+  ax.set_ylabel(f"success, % ({points[0][3]} episodes per seed)")
+  devices = ", ".join(sorted({p[2] for p in points}))
+  ax.set_title(f"decoding steps: success, mean ± std over {'/'.join(map(str, seeds))} seed(s); {devices}", fontsize=9)
   fig.tight_layout()
   path = os.path.join(out, "steps.png")
   fig.savefig(path, dpi=120)

@@ -152,7 +152,7 @@ def test_steps_figure_from_the_steps_files_only(tmp_path):
     for seed in (0, 1):
       path = abl.result_path(out, "steps", f"T{t}", seed)
       os.makedirs(os.path.dirname(path), exist_ok=True)
-      json.dump({**_result(rate), "wall_time_s": 10.0 * t}, open(path, "w"))
+      json.dump(_result(rate), open(path, "w"))
   abl.write_table(out, list(abl.GROUPS), [])
   with open(os.path.join(out, "steps.png"), "rb") as f:
     assert f.read(8) == b"\x89PNG\r\n\x1a\n"
