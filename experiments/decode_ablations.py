@@ -141,9 +141,9 @@ def write_table(out: str, groups: Sequence[str], perturbations: Sequence[str]) -
 
 def steps_figure(out: str):
   """OUT/steps.png from the steps group's files: success against T (each seed a dot, mean ± std), the
-  quality half of issue 16's speed-quality figure (the paper fixes T = 12 and shows no sweep). The speed half (chunks/s) is not drawn from these
-  files: an eval's wall time includes the environment and whatever else shares the machine, so it
-  comes from `benchmarks/decode_latency.py` on the card instead. Returns the path, or None (no file
+  quality half of issue 16's speed-quality figure (the paper fixes T = 12 and shows no sweep). The
+  speed half (chunks/s) is not drawn from these files: an eval's wall time includes the environment
+  and whatever else shares the machine, so it comes from `benchmarks/decode_latency.py` on the card. Returns the path, or None (no file
   written) when no steps row has a results file."""
   points = []  # (T, [rates %], device, episodes per seed)
   for setting, _, _ in GROUPS["steps"]:
