@@ -93,20 +93,22 @@ def folder_perturbations(out: str, perturbations: Sequence[str]) -> List[str]:
   return list(perturbations) + [p for p in found if p not in perturbations]
 
 
+def setting_results(out: str, group: str, setting: str) -> List[Tuple[str, dict]]:
+  """[(file name, results)] of OUT/GROUP/SETTING/seed*.json that pass the schema, in name order."""
+  d = os.path.join(out, group, setting)
+  found = sorted(f for f in os.listdir(d) if f.startswith("seed") and f.endswith(".json")) if os.path.isdir(d) else []
+  return [(f, r) for f in found for r in [load_valid(os.path.join(d, f))] if r is not None]
+
+
 def table_rows(out: str, groups: Sequence[str], perturbations: Sequence[str]):
   """[(group, setting, paper, summary or None)] from the files under `out`."""
   rows, digests = [], {}  # params digest -> the first file that has it
   for group, setting, _, paper in plan(groups, perturbations):
-    d = os.path.join(out, group, setting)
-    found = sorted(f for f in os.listdir(d) if f.startswith("seed") and f.endswith(".json")) if os.path.isdir(d) else []
-    res = []
-    for f in found:
-      r = load_valid(os.path.join(d, f))
-      if r is None:
-        continue
-      res.append(r)
+    res = setting_results(out, group, setting)
+    for f, r in res:
       if r.get("params_digest"):  # files from before 2026-12-22 have none
         digests.setdefault(r["params_digest"], os.path.join(group, setting, f))
+    res = [r for _, r in res]
     if len(digests) > 1:
       raise ValueError(f"the results under {out} come from different checkpoints (params digests: "
                        + ", ".join(f"{k} in {v}" for k, v in digests.items()) + "): a decoding ablation compares "
@@ -143,13 +145,11 @@ def steps_figure(out: str):
   """OUT/steps.png from the steps group's files: success against T (each seed a dot, mean ± std), the
   quality half of issue 16's speed-quality figure (the paper fixes T = 12 and shows no sweep). The
   speed half (chunks/s) is not drawn from these files: an eval's wall time includes the environment
-  and whatever else shares the machine, so it comes from `benchmarks/decode_latency.py` on the card. Returns the path, or None (no file
-  written) when no steps row has a results file."""
+  and whatever else shares the machine, so it comes from `benchmarks/decode_latency.py` on the card.
+  Returns the path, or None (no file written) when no steps row has a results file."""
   points = []  # (T, [rates %], device, episodes per seed)
   for setting, _, _ in GROUPS["steps"]:
-    d = os.path.join(out, "steps", setting)
-    res = [r for f in (sorted(os.listdir(d)) if os.path.isdir(d) else []) if f.startswith("seed")
-           and f.endswith(".json") for r in [load_valid(os.path.join(d, f))] if r is not None]
+    res = [r for _, r in setting_results(out, "steps", setting)]
     if res:
       points.append((int(setting[1:]), [100 * r["success_rate"] for r in res], res[0]["device"], res[0]["episodes"]))
   if not points:

@@ -1,4 +1,5 @@
 """Small datasets and runners shared by the training and evaluation tests."""
+import json
 import os
 import subprocess
 import sys
@@ -42,7 +43,6 @@ def write_tiny_dataset(root, **kw):
 
 def train_metrics(workdir):
   """The rows of a training run's metrics.jsonl, in order."""
-  import json
   with open(os.path.join(workdir, "metrics.jsonl")) as f:
     return [json.loads(l) for l in f]
 

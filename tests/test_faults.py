@@ -5,7 +5,6 @@ Every test here failed on the code before issue 15 (docs/reliability.md maps eac
 guarantee). Faults are injected by tests/_faulty_train.py (SIGKILL at a chosen step or inside
 the tokenizer write, NaN params from one update) or by editing files of a finished workdir.
 """
-import json
 import os
 import re
 import random

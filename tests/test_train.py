@@ -1,5 +1,4 @@
 """`python -m ddvla_jax.train`: smoke run, kill/resume, sharding, bad input."""
-import json
 import os
 import shutil
 import signal
@@ -16,8 +15,6 @@ from jax.sharding import PartitionSpec as P
 from _fixtures import REPO, checkpoint_params, run_module, train_metrics
 
 TRAIN = "ddvla_jax.train"
-
-
 
 
 def test_cli_trains_checkpoints_and_loss_goes_down(tiny_run, tmp_path, tiny_args, jax_cache_env):
