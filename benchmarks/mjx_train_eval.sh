@@ -24,7 +24,9 @@
 # own EVAL_TIMEOUT, and the first one compiles the policy (~110 s on an H200 when the cache misses).
 set -euo pipefail
 OUT=${OUT:-/tmp/mjx_out}; SUITE=${SUITE:-spatial}; CONFIG=${CONFIG:-small}
-WD=${WD:-/tmp/wd_${CONFIG}_$SUITE}${SEED:+_seed$SEED}  # SEED (optional): config.seed, and its own workdir
+# SEED (optional): config.seed, and its own workdir. EPISODES names the default workdir too: another
+# demo set is another run, which the held machine's workdir of the first would refuse.
+WD=${WD:-/tmp/wd_${CONFIG}_$SUITE${EPISODES:+_ep$EPISODES}}${SEED:+_seed$SEED}
 TRAIN_TIMEOUT=${TRAIN_TIMEOUT:-0}; EVAL_TIMEOUT=${EVAL_TIMEOUT:-0}
 args=(--config=configs/mjx.py:$CONFIG --workdir="$WD" --config.data.suite="$SUITE")
 [ -n "${STEPS:-}" ] && args+=(--config.train.steps="$STEPS" --config.optim.total_steps="$STEPS")
@@ -53,8 +55,13 @@ if [ "${TRAIN:-1}" != 0 ]; then
     prewarm=$!
   fi
   # shellcheck disable=SC2086
-  timeout "$TRAIN_TIMEOUT" python3 -m ddvla_jax.train "${args[@]}" ${TRAIN_ARGS:-} \
-    || echo "train exited with $? (124: cut at TRAIN_TIMEOUT=${TRAIN_TIMEOUT}s); evaluating the latest checkpoint"
+  rc=0; timeout "$TRAIN_TIMEOUT" python3 -m ddvla_jax.train "${args[@]}" ${TRAIN_ARGS:-} || rc=$?
+  case $rc in
+    0) ;;
+    124|137) echo "train cut at TRAIN_TIMEOUT=${TRAIN_TIMEOUT}s (exit $rc); evaluating the latest checkpoint" ;;
+    # Any other exit wrote no checkpoint of this run (a refused workdir holds another run's): stop.
+    *) echo "train failed (exit $rc); not evaluating"; [ -n "$prewarm" ] && { touch "$trained"; kill "$prewarm" 2>/dev/null; }; exit "$rc" ;;
+  esac
 fi
 t1=$(date +%s)
 if [ -n "$prewarm" ]; then  # (also with EVAL=0: the cache it fills serves the next call's eval)

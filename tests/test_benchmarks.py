@@ -629,3 +629,53 @@ def test_serve_load_tiny_report(tmp_path, monkeypatch):
   assert level["n"] == 3 and level["errors"] == 0 and level["batch_size_histogram"] == {"1": 3}
   assert _positive(level["p50_ms"]) and _positive(report["in_process_policy_infer_b1"]["p50_ms"])
   assert _positive(report["server_compile_s"]) and "cut_short" not in report
+
+
+def _train_eval_with_train_exit(tmp_path, train_rc, **extra):
+  """Runs mjx_train_eval.sh with a `python3` whose train writes metrics into its workdir and exits
+  with train_rc; returns (completed process, logged argv lines of the other python3 calls)."""
+  import subprocess
+  shim, log = tmp_path / "bin", tmp_path / "calls.txt"
+  shim.mkdir(exist_ok=True)
+  log.unlink(missing_ok=True)
+  (shim / "python3").write_text(f"""#!/bin/bash
+case "$*" in
+  *ddvla_jax.train*) wd=$(printf '%s\\n' "$@" | sed -n 's/^--workdir=//p'); mkdir -p "$wd"
+    echo '{{"step": 1, "loss": 1.0}}' > "$wd/metrics.jsonl"; echo "$*" >> {log}; exit {train_rc} ;;
+  *) echo "$*" >> {log} ;;
+esac
+""")
+  (shim / "python3").chmod(0o755)
+  env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"), **extra)
+  r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "mjx_train_eval.sh")], cwd=tmp_path, env=env,
+                     capture_output=True, text=True, timeout=60)
+  return r, (log.read_text().splitlines() if log.exists() else [])
+
+
+def test_mjx_train_eval_evaluates_a_cut_training_but_not_a_refused_one(tmp_path):
+  """A training cut by TRAIN_TIMEOUT (124) leaves checkpoints of this run: they are evaluated. A train
+  that fails (2: the workdir belongs to another run, bad flags) leaves none of this run, and an eval
+  there would report another run's checkpoint as this one's (it happened on a held GPU machine)."""
+  wd = str(tmp_path / "wd")
+  r, calls = _train_eval_with_train_exit(tmp_path, 124, WD=wd)
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert any(c.startswith("-m ddvla_jax.eval") for c in calls), calls
+  r, calls = _train_eval_with_train_exit(tmp_path, 2, WD=wd)
+  assert r.returncode == 2, r.stdout + r.stderr
+  assert "train failed (exit 2); not evaluating" in r.stdout + r.stderr
+  assert not any(c.startswith("-m ddvla_jax.eval") for c in calls), calls
+
+
+def test_mjx_train_eval_default_workdir_names_the_demo_count(tmp_path):
+  """EPISODES=150 on a machine that holds the 50-demo run's workdir: its own default workdir, not a
+  resume of (or a refusal by) the other run's; an explicit WD is the user's name."""
+  wds = []
+  for extra in ({"EPISODES": "150", "SEED": "1"}, {"SEED": "1"}, {"EPISODES": "150", "WD": str(tmp_path / "mine")}):
+    r, calls = _train_eval_with_train_exit(tmp_path, 0, CONFIG="tiny", SUITE=f"s{os.getpid()}", **extra)
+    assert r.returncode == 0, r.stdout + r.stderr
+    wds.append([c for c in calls if c.startswith("-m ddvla_jax.train")][0].split("--workdir=")[1].split()[0])
+  suite = f"s{os.getpid()}"
+  assert wds == [f"/tmp/wd_tiny_{suite}_ep150_seed1", f"/tmp/wd_tiny_{suite}_seed1", str(tmp_path / "mine")], wds
+  import shutil
+  for w in wds[:2]:
+    shutil.rmtree(w, ignore_errors=True)

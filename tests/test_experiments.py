@@ -33,6 +33,11 @@ def test_seed_summary_mean_std_and_refuses_mixed_runs():
   assert seed_summary([_result(0.5), {**_result(0.7), "weights": "params"}])["n"] == 2
   with pytest.raises(ValueError, match="differ in the params evaluated"):
     seed_summary([_result(0.5), {**_result(0.7), "weights": "ema"}])
+  # Seeds run on two cards: the summary names both, not the first run's alone.
+  mixed = seed_summary([{**_result(0.5), "device": "gpu:NVIDIA H200"}, {**_result(0.7), "device": "gpu:NVIDIA H100"},
+                        {**_result(0.6), "device": "gpu:NVIDIA H100"}])
+  assert mixed["device"] == "gpu:NVIDIA H100, gpu:NVIDIA H200"
+  assert seed_summary([_result(0.5), _result(0.6)])["device"] == "cpu:cpu"
 
 
 def test_plan_names_ood_groups_and_rejects_unknown():

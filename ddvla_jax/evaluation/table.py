@@ -26,7 +26,8 @@ def format_table(result: Dict[str, Any]) -> str:
 
 
 def seed_summary(results) -> Dict[str, Any]:
-  """Success over runs that differ only in a seed: {"mean", "std", "min", "max", "n", "episodes", "suite", "device"}.
+  """Success over runs that differ only in a seed: {"mean", "std", "min", "max", "n", "episodes", "suite", "device"}
+  ("device": the runs' distinct devices, sorted and comma-joined).
 
   `results`: results dicts (one per seed) of the same suite and episode count; std is the
   population std over seeds (0 for one seed), rates are fractions.
@@ -42,8 +43,10 @@ def seed_summary(results) -> Dict[str, Any]:
   if len(weights) > 1:
     raise ValueError(f"seed_summary: runs differ in the params evaluated {sorted(weights)} (EMA vs trained: "
                      "evaluate every seed with the same --weights)")
+  # Seeds of one recipe may come from different cards (a short-slot GPU gives whichever is free): all named.
+  devices = ", ".join(sorted({r.get("device", "") for r in results}))
   return {**spread([float(r["success_rate"]) for r in results]), "episodes": episodes.pop(),
-          "suite": suites.pop(), "device": results[0].get("device", "")}
+          "suite": suites.pop(), "device": devices}
 
 
 def spread(rates) -> Dict[str, Any]:
