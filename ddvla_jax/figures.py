@@ -15,6 +15,19 @@ import numpy as np
 DIM_NAMES = ("x", "y", "z", "rx", "ry", "rz", "grip")
 
 
+def save(fig, path: str, dpi: int = 110, tight: bool = True) -> str:
+  """Writes a matplotlib figure to `path` (its folder made if missing) and closes it: the one way
+  the project's figures reach disk. Returns path."""
+  import matplotlib.pyplot as plt
+  import os
+  if tight:
+    fig.tight_layout()
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  fig.savefig(path, dpi=dpi)
+  plt.close(fig)
+  return path
+
+
 def token_frequency(tokens: np.ndarray, num_bins: int) -> np.ndarray:
   """`tokens: [N, D]` int training-set action tokens -> `[D, K]` relative frequencies."""
   tokens = np.asarray(tokens)
@@ -79,9 +92,7 @@ def decoding_order_figure(trace_tokens: np.ndarray, trace_committed: np.ndarray,
   fig.suptitle("decoding order: committed tokens colored by training-set frequency (grey = [MASK])", fontsize=8)
   if im is not None:
     fig.colorbar(im, ax=axes, shrink=0.6, label="token frequency")
-  fig.savefig(path, dpi=130)
-  plt.close(fig)
-  return path
+  return save(fig, path, dpi=130, tight=False)  # the colorbar spans the axes grid: no tight layout
 
 
 def loss_curve(metrics: Sequence[dict], path: str, keys=("loss", "masked_token_accuracy"),
@@ -100,7 +111,4 @@ def loss_curve(metrics: Sequence[dict], path: str, keys=("loss", "masked_token_a
     ax.grid(alpha=0.3)
   if title:
     fig.suptitle(title, fontsize=9)
-  fig.tight_layout()
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
-  return path
+  return save(fig, path, dpi=120)

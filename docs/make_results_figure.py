@@ -17,6 +17,7 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from ddvla_jax import figures
 from ddvla_jax.evaluation import results as results_lib
 from ddvla_jax.evaluation import table
 
@@ -117,10 +118,7 @@ def figure(rows: List[Dict], path: str) -> None:
     ax2.text(j, ys[i], f"{100 * v:.0f}", ha="center", va="center", fontsize=7, color="w" if v < 0.6 else "k")
   fig.colorbar(im, ax=ax2, label="success %, mean over the recipe's runs")
   fig.suptitle("Every committed MJX spatial run (blue: 2-core CPU, green: GPU, card named per row)", fontsize=10)
-  fig.tight_layout()
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  figures.save(fig, path)
 
 
 def main(argv=None) -> None:

@@ -26,6 +26,7 @@ from typing import Dict, List, Sequence, Tuple
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _runs import Progress, call, load_valid, module_cmd, write_markdown  # noqa: E402
+from ddvla_jax import figures  # noqa: E402
 from ddvla_jax.evaluation.table import seed_summary, format_mean_spread  # noqa: E402
 
 # group -> [(setting name, eval flags, the paper's number or None)]. The paper's figures are
@@ -176,11 +177,7 @@ def steps_figure(out: str):
   ax.set_ylabel(f"success, % ({points[0][3]} episodes per seed)")
   devices = ", ".join(sorted({p[2] for p in points}))
   ax.set_title(f"decoding steps: success, mean ± std over {'/'.join(map(str, seeds))} seed(s); {devices}", fontsize=9)
-  fig.tight_layout()
-  path = os.path.join(out, "steps.png")
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
-  return path
+  return figures.save(fig, os.path.join(out, "steps.png"), dpi=120)
 
 
 def main(argv=None) -> int:

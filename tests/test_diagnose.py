@@ -48,3 +48,47 @@ def test_heldout_accuracy_scores_exact_bins_per_dim():
   assert set(r["per_instruction"]) == {e["language_instruction"] for e in eps}
   with pytest.raises(ValueError, match="stride"):
     diagnose.heldout_rows(eps, 4, stride=0)
+
+
+def _mjx_results(success_fn, suite="spatial", tasks=(0, 4)):
+  """A valid MJX results dict whose (task, init) outcomes are success_fn(task_id, init_id) -> bool."""
+  from ddvla_jax.evaluation import results as results_lib
+  init_ids = list(range(50))
+  rows = []
+  for t in tasks:
+    by_init = [int(bool(success_fn(t, i))) for i in init_ids]
+    rows.append({"task_id": t, "name": f"t{t}", "instruction": "i", "episodes": 50, "successes": sum(by_init),
+                 "success_rate": sum(by_init) / 50, "success_by_init": by_init, "decode_failures": 0})
+  k = sum(r["successes"] for r in rows)
+  r = {"benchmark": "mjx", "suite": suite, "perturbation": None, "tasks": rows, "success_rate": k / (50 * len(tasks)),
+       "episodes": 50 * len(tasks), "seeds": {"rng": 0, "init_ids": init_ids}, "decoder": {},
+       "checkpoint_step": 1, "device": "cpu:cpu", "date": "2026-12-22", "wall_time_s": 1.0, "decode_failures": 0}
+  results_lib.validate(r)
+  return r
+
+
+def test_success_by_position_finds_the_body_that_decides_success(tmp_path):
+  """Task 4 succeeds exactly when bowl_a sits at y > its mean, task 0 everywhere: the analysis names
+  bowl_a.y (r > 0.8) for task 4, no body for task 0 (nothing to explain), and counts runs per init."""
+  from ddvla_jax.envs.suite import init_layout
+  from ddvla_jax.evaluation import layout
+  ys = np.array([init_layout("spatial", 4, i)["bowl_a"][1] for i in range(50)])
+  decide = lambda t, i: t == 0 or ys[i] > ys.mean()
+  a = layout.analyse([_mjx_results(decide), _mjx_results(decide)])
+  t0, t4 = a["tasks"]
+  assert t4["best"] == "bowl_a.y" and t4["r"] > 0.8, t4["best"]
+  assert t4["count_by_init"] == [2 * int(y > ys.mean()) for y in ys]
+  assert t0["best"] is None and t0["r"] is None and t0["success_rate"] == 1.0
+  assert max(abs(v) for v in t4["best_displacement_cm"]) <= 1.0 + 1e-6  # spatial noise: +-1 cm
+  # Runs of different eval set-ups are refused; the CLI writes the JSON and the figure.
+  with pytest.raises(Exception, match="differ in suite"):
+    layout.analyse([_mjx_results(decide), _mjx_results(decide, tasks=(0, 5))])
+  import json
+  files = []
+  for k in range(2):
+    files.append(str(tmp_path / f"r{k}.json"))
+    json.dump(_mjx_results(decide), open(files[-1], "w"))
+  assert layout.main(files + [f"--out={tmp_path / 'out'}"]) == 0
+  assert json.load(open(tmp_path / "out" / "by_position.json"))["tasks"][1]["best"] == "bowl_a.y"
+  assert (tmp_path / "out" / "by_position.png").stat().st_size > 10_000
+  assert layout.main([str(tmp_path / "missing.json"), f"--out={tmp_path / 'o2'}"]) == 2

@@ -182,3 +182,23 @@ def test_pick_centres_tightly_only_over_objects_nearly_as_wide_as_the_gripper():
     assert hover(base) == 0.02 and hover(vis) == 0.005
     base_tols = {w["tol"] for t in base.tasks for w in t.plan(base)}
     assert 0.005 not in base_tols
+
+
+@pytest.mark.parametrize("suite,perturbation,seed", [("spatial", None, 0), ("object", "layout", 1),
+                                                      ("goal", "vision", 0)])
+def test_init_layout_is_where_the_env_puts_every_body(suite, perturbation, seed):
+  """`init_layout` (no MuJoCo model) gives the positions the Env's tables hold: free bodies in
+  qpos, fixed ones in body_pos, for every task and a spread of inits (object: its own init_fn)."""
+  env = suite_lib.Env(suite, perturbation, render=False, seed=seed)
+  q, bpos = np.asarray(env._init_qpos), np.asarray(env._init_body_pos)
+  for t in range(env.num_tasks):
+    for i in (0, 17, 49):
+      pos = suite_lib.init_layout(suite, t, i, seed=seed, perturbation=perturbation)
+      for name, p in pos.items():
+        b = env.spec.body(name)
+        got = q[t, i, env._free_qadr[name]:env._free_qadr[name] + 3] if b.kind == "free" else bpos[t, i, env.body_id(name)]
+        np.testing.assert_allclose(got, p, atol=1e-6, err_msg=f"{suite} task {t} init {i} {name}")
+  with pytest.raises(ValueError, match="init_id 50 out of range"):
+    suite_lib.init_layout(suite, 0, 50)
+  with pytest.raises(ValueError, match="task_id 10 out of range"):
+    suite_lib.init_layout(suite, 10, 0)

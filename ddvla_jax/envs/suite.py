@@ -141,35 +141,6 @@ class Env:
   def body_id(self, name):
     return self._bid[name]
 
-  def _layout_positions(self, task, rng, init_id):
-    """Body name -> world position of its origin for one init state."""
-    s = self.spec
-    lay = dict(task.layout)
-    if task.init_fn is not None:
-      lay = task.init_fn(rng, init_id, lay)
-    pos = {}
-    noise = {}
-    for name, v in lay.items():
-      if v[0] == "on":
-        continue
-      x, y = v
-      n = rng.uniform(-task.noise, task.noise, 2)
-      noise[name] = n
-      b = s.body(name)
-      pos[name] = np.array([x + n[0], y + n[1], b.half_height])
-    for name, v in lay.items():
-      if v[0] != "on":
-        continue
-      _, sup, dx, dy = v
-      n = noise[sup] + rng.uniform(-0.004, 0.004, 2)
-      bx, by = lay[sup]
-      pos[name] = np.array([bx + dx + n[0], by + dy + n[1],
-                            pos[sup][2] + s.top(sup) + s.body(name).half_height])
-    if self.mirror:
-      for p in pos.values():
-        p[1] = -p[1]
-    return pos
-
   def _build_inits(self):
     m = self.mj_model
     s = self.spec
@@ -183,8 +154,7 @@ class Env:
     suite_idx = tasks_lib.SUITES.index(self.suite_name)
     for t, task in enumerate(s.tasks):
       for i in range(N):
-        rng = np.random.default_rng([self.seed, suite_idx, t, i])
-        pos = self._layout_positions(task, rng, i)
+        pos = layout_positions(s, task, _init_rng(self.seed, suite_idx, t, i), i, self.mirror)
         _check_overlaps(s, pos, f"{self.suite_name}/{task.name}/init{i}")
         q = q0.copy()
         for k, n in enumerate(free):
@@ -353,6 +323,57 @@ class Env:
     reward = (success & ~state.success).astype(jnp.float32)
     return state.replace(data=data, obs=self._obs(data, rgba), success=success, done=done,
                          failed=failed, steps=steps, geom_rgba=rgba, reward=reward)
+
+
+def _init_rng(seed: int, suite_idx: int, task_id: int, init_id: int) -> np.random.Generator:
+  """The generator of one init state: the same tables whichever tasks or inits a caller builds."""
+  return np.random.default_rng([int(seed), int(suite_idx), int(task_id), int(init_id)])
+
+
+def layout_positions(spec, task, rng, init_id: int, mirror: bool = False) -> dict:
+  """Body name -> world position [3] of its origin for one init state of `task` (a `tasks.Task` of
+  `spec`): the task's layout (after its `init_fn`), each placed body moved by uniform noise within
+  +-task.noise, bodies `("on", support, dx, dy)` following their support; `mirror` flips y."""
+  lay = dict(task.layout)
+  if task.init_fn is not None:
+    lay = task.init_fn(rng, init_id, lay)
+  pos, noise = {}, {}
+  for name, v in lay.items():
+    if v[0] == "on":
+      continue
+    x, y = v
+    n = rng.uniform(-task.noise, task.noise, 2)
+    noise[name] = n
+    pos[name] = np.array([x + n[0], y + n[1], spec.body(name).half_height])
+  for name, v in lay.items():
+    if v[0] != "on":
+      continue
+    _, sup, dx, dy = v
+    n = noise[sup] + rng.uniform(-0.004, 0.004, 2)
+    bx, by = lay[sup]
+    pos[name] = np.array([bx + dx + n[0], by + dy + n[1], pos[sup][2] + spec.top(sup) + spec.body(name).half_height])
+  if mirror:
+    for p in pos.values():
+      p[1] = -p[1]
+  return pos
+
+
+def init_layout(suite: str, task_id: int, init_id: int, seed: int = 0, perturbation: str | None = None) -> dict:
+  """Body name -> world position [3] in init state `init_id` of task `task_id`, exactly as
+  `Env(suite, perturbation, seed=seed)` places it (seed 0: the evaluation tables; the demos use
+  seed 1), without building the MuJoCo model: for relating success to where the objects were."""
+  if suite not in tasks_lib.SUITES:
+    raise ValueError(f"unknown suite {suite!r}; expected one of {tasks_lib.SUITES}")
+  spec = tasks_lib.get_suite(suite)
+  if "vision" in parse_perturbation(perturbation):  # as Env does: its bodies may differ
+    spec = tasks_lib.apply_vision(spec)
+  if not 0 <= int(task_id) < len(spec.tasks):
+    raise ValueError(f"task_id {task_id} out of range for suite {suite!r} ({len(spec.tasks)} tasks)")
+  if not 0 <= int(init_id) < tasks_lib.NUM_INITS:
+    raise ValueError(f"init_id {init_id} out of range: {tasks_lib.NUM_INITS} init states per task")
+  mirror = "layout" in parse_perturbation(perturbation)
+  rng = _init_rng(seed, tasks_lib.SUITES.index(suite), task_id, init_id)
+  return layout_positions(spec, spec.tasks[int(task_id)], rng, int(init_id), mirror)
 
 
 def _check_overlaps(s, pos, where):

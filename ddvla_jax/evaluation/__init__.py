@@ -11,6 +11,7 @@
   workers.py   spawned LIBERO worker processes, with dead-worker detection
   mjx.py       batched MJX evaluation (`python -m ddvla_jax.eval`)
   libero.py    real LIBERO / LIBERO-PRO evaluation with resume (`python -m ddvla_jax.eval_libero`)
+  layout.py    success per init state against where the objects were (`python -m ddvla_jax.evaluation.layout`)
 
 The LIBERO episode loop and protocol live beside the env adapter, in
 `ddvla_jax/envs/libero_episodes.py`.

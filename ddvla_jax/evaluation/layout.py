@@ -1,0 +1,141 @@
+"""Does success depend on where the objects were? Success per init state against the init layout.
+
+    python -m ddvla_jax.evaluation.layout RESULTS.json [RESULTS.json ...] --out=DIR
+
+Every MJX init state moves each placed body by uniform noise (+-1-2 cm, `tasks.Task.noise`).
+A policy that localizes the objects succeeds wherever they are; one that has learned a mean
+trajectory succeeds only when the object it must grasp happens to sit near where that trajectory
+goes. This module reads MJX results files of one suite and perturbation (runs that differ in a
+seed, or in the params evaluated), counts per (task, init) how many of them succeeded, and
+correlates that count with each body's displacement along x and y (`envs.suite.init_layout`, the
+same positions the env's tables hold). Writes DIR/by_position.json (per task: the body and axis
+whose displacement best predicts success, Pearson r, and every body's r) and DIR/by_position.png
+(per task: success against that displacement).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any, Dict, Sequence
+
+import numpy as np
+
+from ddvla_jax import figures
+from ddvla_jax.evaluation import results as results_lib
+from ddvla_jax.evaluation.flags import EvalError
+
+AXES = ("x", "y")
+
+
+def successes_by_init(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+  """Runs (MJX results dicts of one suite, perturbation and init-id list) -> {"suite", "perturbation",
+  "init_ids" [N], "task_ids" [T], "count" [T, N] int: runs that succeeded at (task, init), "runs"}."""
+  if not runs:
+    raise EvalError("no results files given")
+  first = runs[0]
+  for r in runs:
+    if r.get("benchmark") != "mjx":
+      raise EvalError(f"success by position needs MJX results; got benchmark {r.get('benchmark')!r}")
+    key = (r["suite"], r.get("perturbation"), r["seeds"]["init_ids"], [t["task_id"] for t in r["tasks"]])
+    if key != (first["suite"], first.get("perturbation"), first["seeds"]["init_ids"],
+               [t["task_id"] for t in first["tasks"]]):
+      raise EvalError("results differ in suite, perturbation, tasks or init ids; compare runs of one eval set-up")
+  count = np.sum([[t["success_by_init"] for t in r["tasks"]] for r in runs], axis=0).astype(int)
+  return {"suite": first["suite"], "perturbation": first.get("perturbation"),
+          "init_ids": list(first["seeds"]["init_ids"]), "task_ids": [t["task_id"] for t in first["tasks"]],
+          "names": [t["name"] for t in first["tasks"]], "count": count, "runs": len(runs)}
+
+
+def displacements(suite: str, task_id: int, init_ids: Sequence[int], perturbation=None) -> Dict[str, np.ndarray]:
+  """'body.axis' -> [N] displacement (m) of that body from its mean over `init_ids`, for the bodies whose
+  position varies between inits (the eval tables: env seed 0)."""
+  from ddvla_jax.envs.suite import init_layout
+  pos = [init_layout(suite, task_id, i, seed=0, perturbation=perturbation) for i in init_ids]
+  out = {}
+  for name in sorted(pos[0]):
+    for k, ax in enumerate(AXES):
+      v = np.array([p[name][k] for p in pos])
+      if np.ptp(v) > 1e-6:
+        out[f"{name}.{ax}"] = v - v.mean()
+  return out
+
+
+def analyse(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+  """Per task: Pearson r between the success count and each body's displacement, the best one first."""
+  s = successes_by_init(runs)
+  tasks = []
+  for row, tid, name in zip(s["count"], s["task_ids"], s["names"]):
+    disp = displacements(s["suite"], tid, s["init_ids"], s["perturbation"])
+    # An all-success or all-failure task has no variance to explain: r is undefined, not 0.
+    rs = {k: (float(np.corrcoef(v, row)[0, 1]) if row.std() > 0 else None) for k, v in disp.items()}
+    ranked = sorted((k for k in rs if rs[k] is not None), key=lambda k: -abs(rs[k]))
+    best = ranked[0] if ranked else None
+    tasks.append({"task_id": tid, "name": name, "success_rate": float(row.mean() / s["runs"]),
+                  "best": best, "r": rs[best] if best else None, "r_by_body_axis": rs,
+                  "count_by_init": row.tolist(),
+                  "best_displacement_cm": (100 * disp[best]).round(3).tolist() if best else None})
+  return {"suite": s["suite"], "perturbation": s["perturbation"], "runs": s["runs"], "init_ids": s["init_ids"],
+          "tasks": tasks}
+
+
+def figure(analysis: Dict[str, Any], path: str, title: str = "") -> None:
+  """One panel per task: the fraction of runs that succeeded at each init (dots) against the
+  displacement of the best-correlated body along its axis, with the mean in 4 equal-count bins."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  tasks = analysis["tasks"]
+  cols = min(5, len(tasks))
+  rows = -(-len(tasks) // cols)
+  fig, axes = plt.subplots(rows, cols, figsize=(3.1 * cols, 2.7 * rows), squeeze=False, sharey=True)
+  n = analysis["runs"]
+  for ax, t in zip(axes.flat, tasks):
+    frac = np.asarray(t["count_by_init"]) / n
+    if t["best"] is None:
+      ax.text(0.5, 0.5, f"success {100 * t['success_rate']:.0f}% at every init", ha="center", transform=ax.transAxes)
+    else:
+      x = np.asarray(t["best_displacement_cm"])
+      jitter = (np.random.default_rng(t["task_id"]).random(len(frac)) - 0.5) * (0.6 / max(n, 1))
+      ax.scatter(x, frac + jitter, s=12, alpha=0.6)
+      order = np.argsort(x)
+      bins = np.array_split(order, 4)
+      ax.plot([x[b].mean() for b in bins], [frac[b].mean() for b in bins], "k-o", ms=3, lw=1.2)
+      ax.set_xlabel(f"{t['best']} displacement, cm  (r = {t['r']:+.2f})", fontsize=8)
+    ax.set_title(f"{t['task_id']} {t['name'][:28]}  {100 * t['success_rate']:.0f}%", fontsize=8)
+    ax.set_ylim(-0.1, 1.1)
+    ax.grid(alpha=0.3)
+  for ax in axes.flat[len(tasks):]:
+    ax.axis("off")
+  for ax in axes[:, 0]:
+    ax.set_ylabel(f"success, fraction of {n} runs", fontsize=8)
+  fig.suptitle(title or f"MJX {analysis['suite']}: success per init against the displaced body", fontsize=10)
+  figures.save(fig, path)
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p.add_argument("results", nargs="+", help="MJX results.json files of one suite and perturbation")
+  p.add_argument("--out", required=True, help="folder for by_position.json and by_position.png")
+  p.add_argument("--title", default="", help="figure title (name the runs and the card)")
+  args = p.parse_args(argv)
+  try:
+    analysis = analyse([results_lib.read_results(f) for f in args.results])
+  except (EvalError, OSError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  analysis["files"] = list(args.results)
+  os.makedirs(args.out, exist_ok=True)
+  with open(os.path.join(args.out, "by_position.json"), "w") as f:
+    json.dump(analysis, f, indent=1)
+  figure(analysis, os.path.join(args.out, "by_position.png"), args.title)
+  for t in analysis["tasks"]:
+    r = "n/a" if t["r"] is None else f"{t['r']:+.2f}"
+    print(f"task {t['task_id']:>2} {100 * t['success_rate']:5.1f}%  best {t['best'] or '-':<14} r {r}  {t['name']}")
+  print(f"wrote {args.out}/by_position.json and by_position.png")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
