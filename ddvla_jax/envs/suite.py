@@ -70,9 +70,7 @@ class Env:
     self.suite_name = suite
     self.perturbation = perturbation
     self._perturbation = parse_perturbation(perturbation)
-    spec = tasks_lib.get_suite(suite)
-    if "vision" in self._perturbation:
-      spec = tasks_lib.apply_vision(spec)
+    spec = _suite_spec(suite, self._perturbation)
     self.mirror = "layout" in self._perturbation
     self.spec = spec
     self.image_size = int(image_size)
@@ -325,6 +323,12 @@ class Env:
                          failed=failed, steps=steps, geom_rgba=rgba, reward=reward)
 
 
+def _suite_spec(suite: str, perturbations: frozenset):
+  """The suite's task spec under parsed perturbations (`vision` rescales and recolours bodies)."""
+  spec = tasks_lib.get_suite(suite)
+  return tasks_lib.apply_vision(spec) if "vision" in perturbations else spec
+
+
 def _init_rng(seed: int, suite_idx: int, task_id: int, init_id: int) -> np.random.Generator:
   """The generator of one init state: the same tables whichever tasks or inits a caller builds."""
   return np.random.default_rng([int(seed), int(suite_idx), int(task_id), int(init_id)])
@@ -364,16 +368,14 @@ def init_layout(suite: str, task_id: int, init_id: int, seed: int = 0, perturbat
   seed 1), without building the MuJoCo model: for relating success to where the objects were."""
   if suite not in tasks_lib.SUITES:
     raise ValueError(f"unknown suite {suite!r}; expected one of {tasks_lib.SUITES}")
-  spec = tasks_lib.get_suite(suite)
-  if "vision" in parse_perturbation(perturbation):  # as Env does: its bodies may differ
-    spec = tasks_lib.apply_vision(spec)
+  perturbations = parse_perturbation(perturbation)
+  spec = _suite_spec(suite, perturbations)
   if not 0 <= int(task_id) < len(spec.tasks):
     raise ValueError(f"task_id {task_id} out of range for suite {suite!r} ({len(spec.tasks)} tasks)")
   if not 0 <= int(init_id) < tasks_lib.NUM_INITS:
     raise ValueError(f"init_id {init_id} out of range: {tasks_lib.NUM_INITS} init states per task")
-  mirror = "layout" in parse_perturbation(perturbation)
   rng = _init_rng(seed, tasks_lib.SUITES.index(suite), task_id, init_id)
-  return layout_positions(spec, spec.tasks[int(task_id)], rng, int(init_id), mirror)
+  return layout_positions(spec, spec.tasks[int(task_id)], rng, int(init_id), "layout" in perturbations)
 
 
 def _check_overlaps(s, pos, where):

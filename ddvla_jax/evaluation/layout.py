@@ -35,12 +35,11 @@ def successes_by_init(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
   if not runs:
     raise EvalError("no results files given")
   first = runs[0]
+  setup = lambda r: (r["suite"], r.get("perturbation"), r["seeds"]["init_ids"], [t["task_id"] for t in r["tasks"]])
   for r in runs:
     if r.get("benchmark") != "mjx":
       raise EvalError(f"success by position needs MJX results; got benchmark {r.get('benchmark')!r}")
-    key = (r["suite"], r.get("perturbation"), r["seeds"]["init_ids"], [t["task_id"] for t in r["tasks"]])
-    if key != (first["suite"], first.get("perturbation"), first["seeds"]["init_ids"],
-               [t["task_id"] for t in first["tasks"]]):
+    if setup(r) != setup(first):
       raise EvalError("results differ in suite, perturbation, tasks or init ids; compare runs of one eval set-up")
   count = np.sum([[t["success_by_init"] for t in r["tasks"]] for r in runs], axis=0).astype(int)
   return {"suite": first["suite"], "perturbation": first.get("perturbation"),
