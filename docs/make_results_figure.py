@@ -44,6 +44,7 @@ RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
                              "mjx_spatial_small_3k_seed2_h100:eval_spatial_params")),
     ("small 3k + EMA 0.999 (its EMA)", ("mjx_spatial_small_3k_seed1_h100:eval_spatial_ema",
                                         "mjx_spatial_small_3k_seed2_h100:eval_spatial_ema")),
+    ("small 3k, 1500 demos", ("mjx_spatial_small_3k_ep150_seed1_h100:eval_spatial_params",)),
     ("small 3k, step 2000 (cut)", ("mjx_spatial_small_3k_seed1_h200_step2000",)),
     ("small 6k, step 6000", ("mjx_spatial_small_6k_seed1_h200:eval_spatial_params",)),
     ("small, step 500 (cut)", ("mjx_spatial_small_h200_step500",)),

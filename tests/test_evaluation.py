@@ -185,3 +185,49 @@ def test_mp4_falls_back_to_gif_with_one_note(tmp_path, monkeypatch, capsys):
   assert [os.path.basename(p) for p in paths] == ["ep0.gif", "ep1.gif"] and all(os.path.exists(p) for p in paths)
   notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
   assert len(notes) == 1 and "no ffmpeg backend" in notes[0] and "pip install imageio-ffmpeg" in notes[0]
+
+
+# ---------------------------------------------------------------- reproducible GPU evals
+def test_xla_flag_default_is_added_once_and_never_overrides_the_users(monkeypatch):
+  from ddvla_jax import _xla_flags
+  monkeypatch.setenv("XLA_FLAGS", "--xla_foo=1")
+  monkeypatch.setattr(_xla_flags, "_backends_started", lambda: False)
+  assert _xla_flags.set_default("xla_gpu_deterministic_ops", "true") == "true"
+  assert os.environ["XLA_FLAGS"] == "--xla_foo=1 --xla_gpu_deterministic_ops=true"
+  assert _xla_flags.set_default("xla_gpu_deterministic_ops", "true") == "true"  # idempotent
+  assert os.environ["XLA_FLAGS"].count("deterministic") == 1
+  assert _xla_flags.value("xla_gpu_deterministic_ops") == "true"
+  monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=false")  # the user's choice wins
+  assert _xla_flags.set_default("xla_gpu_deterministic_ops", "true") == "false"
+  assert os.environ["XLA_FLAGS"] == "--xla_gpu_deterministic_ops=false"
+  monkeypatch.delenv("XLA_FLAGS")
+  assert _xla_flags.value("xla_gpu_deterministic_ops") is None
+
+
+def test_xla_flag_default_refuses_a_started_backend(monkeypatch):
+  # XLA reads XLA_FLAGS once, when the first backend starts: a flag set later would be silently ignored.
+  from ddvla_jax import _xla_flags
+  monkeypatch.setenv("XLA_FLAGS", "")
+  monkeypatch.setattr(_xla_flags, "_backends_started", lambda: True)
+  with pytest.raises(RuntimeError, match="xla_gpu_deterministic_ops.*after"):
+    _xla_flags.set_default("xla_gpu_deterministic_ops", "true")
+  assert os.environ["XLA_FLAGS"] == ""
+
+
+@pytest.mark.parametrize("cli", ["mjx", "libero"])
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_eval_clis_ask_xla_for_deterministic_gpu_ops_before_running(cli, deterministic, monkeypatch):
+  # Measured on an H100 (benchmarks/results/mjx_spatial_small_3k_ep150_seed1_h100/deterministic/):
+  # without the flag two evals of one checkpoint differed in 80 of 500 episodes; with it, in none.
+  import importlib
+  import types
+  from ddvla_jax import _xla_flags
+  from ddvla_jax.evaluation import flags as eval_flags
+  mod = importlib.import_module(f"ddvla_jax.evaluation.{cli}")
+  seen = {}
+  monkeypatch.setenv("XLA_FLAGS", "")
+  monkeypatch.setattr(_xla_flags, "_backends_started", lambda: False)
+  monkeypatch.setattr(mod, "run", lambda argv: seen.setdefault("flags", os.environ["XLA_FLAGS"]))
+  monkeypatch.setattr(eval_flags, "DETERMINISTIC", types.SimpleNamespace(value=deterministic))  # as parsed
+  mod.cli_main(["eval"])
+  assert ("--xla_gpu_deterministic_ops=true" in seen["flags"]) == deterministic, seen

@@ -2,6 +2,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from _fixtures import REPO
@@ -75,3 +76,37 @@ def test_in_memory_demos_are_generated_once_and_reused(tmp_path, monkeypatch):
   marker.unlink()
   train_lib.resolve_data(cfg)
   assert len(calls) == 2
+
+
+def test_demos_beyond_the_tables_build_each_shifted_env_once(monkeypatch):
+  """More demos per task than the 50 init states of a table come from envs with shifted seeds.
+  Building (and so compiling) such an env once per task, not once per suite, cost an H100 run of
+  1500 spatial demos ~12 s per extra batch (`benchmarks/results/mjx_spatial_small_3k_ep150_seed1_h100/`)."""
+  from ddvla_jax.envs import expert as expert_lib
+  from ddvla_jax.envs import generate
+  from ddvla_jax.envs import suite as suite_lib
+
+  class FakeEnv:
+    num_tasks, num_inits, task_names = 3, 4, ("a", "b", "c")
+
+    def __init__(self, seed):
+      self.seed = seed
+
+    def max_steps(self, tids):
+      return np.full(len(tids), 10)
+
+  made = []
+  monkeypatch.setattr(suite_lib, "make_env", lambda s, p, image_size, seed: made.append(seed) or FakeEnv(seed))
+  monkeypatch.setattr(expert_lib, "Expert", lambda env: ("expert", env.seed))
+
+  def episodes(env, expert, task_id, init_ids, progress=None):
+    assert expert == ("expert", env.seed)  # each env is run with its own expert
+    return [{"task": task_id, "seed": env.seed, "init": int(i)} for i in init_ids], np.ones(len(init_ids), bool)
+
+  monkeypatch.setattr(generate, "_episodes_for_task", episodes)
+  eps = list(generate._iter_episodes("spatial", 10, 1, 8, progress=False))
+  assert sorted(made) == [1, 1 + 7919, 1 + 2 * 7919], made  # the table's env + two shifted ones, once each
+  assert len(eps) == 30
+  # Task by task, the table's inits first, then the shifted envs' (the data is the same as before).
+  assert [(e["seed"], e["init"]) for e in eps[:10]] == [(1, i) for i in range(4)] + [(7920, i) for i in range(4)] + [(15839, 0), (15839, 1)]
+  assert [e["task"] for e in eps] == [0] * 10 + [1] * 10 + [2] * 10

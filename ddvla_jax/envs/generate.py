@@ -81,14 +81,21 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
     bar = tqdm(total=env.num_tasks, desc=f"mjx {suite} demos", unit="task",
                bar_format="{l_bar}{bar}| {n:.1f}/{total} tasks [{elapsed}<{remaining}{postfix}]")
   kept = 0
+  # Init states beyond the 50 of the table come from envs with shifted seeds, each built (and its
+  # expert rollout compiled) once for the whole suite: per task, that cost ~12 s per extra batch on an H100.
+  shifted = {0: (env, expert)}
+
+  def env_at(seed_off):
+    if seed_off not in shifted:
+      e = suite_lib.make_env(suite, perturbation, image_size=image_size, seed=rng_seed + 7919 * seed_off)
+      shifted[seed_off] = (e, expert_lib.Expert(e))
+    return shifted[seed_off]
+
   for t in range(env.num_tasks):
-    # Init states beyond the 50 of the table come from envs with shifted seeds.
     done = 0
     seed_off = 0
     while done < episodes_per_task:
-      e = env if seed_off == 0 else suite_lib.make_env(suite, perturbation, image_size=image_size,
-                                                       seed=rng_seed + 7919 * seed_off)
-      ex = expert if seed_off == 0 else expert_lib.Expert(e)
+      e, ex = env_at(seed_off)
       want = min(n_init, episodes_per_task - done)
       limit = int(np.max(e.max_steps(np.full((1,), t, np.int32))))
       if bar is not None and seed_off == 0:

@@ -6,6 +6,7 @@ same spellings (`_`, absl booleans `--video` / `--novideo`) for the same things:
   --workdir --step              the checkpoint (train.py defines the same two flags)
   --weights                     its EMA or its trained params (auto: the EMA where there is one)
   --suite --tasks --episodes_per_task --seed --max_steps --replan --out --video --videos_per_task
+  --deterministic               deterministic GPU ops (set before jax starts a backend: `request_determinism`)
   --steps --ranking --tau0 --temperature --remask --eta_max --schedule --candidates --remask_scope --decoder
   --decode=FIELD=VALUE          decoder settings (None keeps the checkpoint's)
 """
@@ -44,6 +45,10 @@ OUT = flags.DEFINE_string("out", None, "Output directory (results.json, videos/;
                           "figures go to DIR/NAME/).")
 VIDEO = flags.DEFINE_bool("video", False, "Write videos of the first --videos_per_task episodes of each task.")
 VIDEOS_PER_TASK = flags.DEFINE_integer("videos_per_task", 2, "Episodes per task to film with --video.")
+DETERMINISTIC = flags.DEFINE_bool("deterministic", True, "Ask XLA for deterministic GPU ops "
+                                  "(--xla_gpu_deterministic_ops=true unless XLA_FLAGS names it): the same "
+                                  "checkpoint and seed then give the same episodes (~15% more rollout time "
+                                  "on an H100). No effect on CPU, whose evals reproduce anyway.")
 
 # Decoder settings: every ablation is a flag; None keeps the checkpoint's value.
 _DECODER_FLAGS = (  # (DecodeConfig field or "decoder", flag)
@@ -127,3 +132,18 @@ def flags_parser(argv: Sequence[str]) -> List[str]:
   except flags.Error as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
+
+
+def request_determinism() -> bool:
+  """Called by both CLIs before jax starts a backend: asks XLA for deterministic GPU ops under
+  --deterministic (the default). Returns whether they are in effect (the results record it)."""
+  from ddvla_jax import _xla_flags
+  if DETERMINISTIC.value:
+    _xla_flags.set_default(_xla_flags.DETERMINISTIC_OPS, "true")
+  return deterministic_ops()
+
+
+def deterministic_ops() -> bool:
+  """Whether this process's XLA_FLAGS ask for deterministic GPU ops (the results' `xla_deterministic_ops`)."""
+  from ddvla_jax import _xla_flags
+  return _xla_flags.value(_xla_flags.DETERMINISTIC_OPS) == "true"

@@ -359,6 +359,7 @@ def cli_main(argv: Sequence[str]) -> None:
   logging.set_verbosity(logging.WARNING)  # as the MJX eval: no absl INFO lines (jax backend probing) on the console
   compile_cache.enable()
   try:
+    eval_flags.request_determinism()  # before anything starts a backend: XLA reads its flags once
     run(argv)
   except IncompleteRun as e:
     print(format_table(e.results), file=sys.stderr)

@@ -9,7 +9,7 @@ policy inference and env steps inside one jitted `lax.scan` (envs.rollout), acti
 chunks executed open-loop for H steps (`--replan` for fewer). With several devices the
 episodes are split over them. The env renders at the camera size the policy was trained
 on (`policy.source_image_size`). Writes `OUT/results.json` (the shared schema of
-`ddvla_jax.evaluation.results`, plus `compile_time_s`, `num_devices`, per-task
+`ddvla_jax.evaluation.results`, plus `compile_time_s`, `num_devices`, `xla_deterministic_ops`, per-task
 `success_by_init`, and `decode_failures` in total and per task: chunks the policy's
 codec could not decode, 0 but for the FAST head), prints the table, and optionally rollout videos and the
 decoding-order figure. `--suite=all` also writes `all_step<N>.json`
@@ -153,7 +153,8 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
             "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))}, "decoder": decoder_info(policy),
             "checkpoint_step": policy.step, "weights": policy.weights,
             "params_digest": checkpoints.params_digest(policy.params), "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
-            "compile_time_s": compile_s, "compile_cache_hit": cache_hit, "date": datetime.date.today().isoformat()}
+            "compile_time_s": compile_s, "compile_cache_hit": cache_hit, "date": datetime.date.today().isoformat(),
+            "xla_deterministic_ops": eval_flags.deterministic_ops()}
   if decode_stats:
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
   if out_dir:  # the folder is made only for what is written into it (videos, figure)
@@ -292,7 +293,8 @@ def cli_main(argv: Sequence[str]) -> None:
   logging.set_verbosity(logging.WARNING)
   compile_cache.enable()  # the rollout's compile (env reset + step + policy) is the eval's largest fixed cost
   try:
+    eval_flags.request_determinism()  # before anything starts a backend: XLA reads its flags once
     run(argv)
-  except (EvalError, checkpoints.CheckpointError, ValueError, FileNotFoundError) as e:
+  except (EvalError, checkpoints.CheckpointError, ValueError, FileNotFoundError, RuntimeError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
