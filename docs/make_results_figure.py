@@ -1,13 +1,15 @@
 """Writes docs/images/spatial_success.png: every committed MJX spatial-suite run, from its results.json.
 
-  python docs/make_results_figure.py            # -> docs/images/spatial_success.png
+  python docs/make_results_figure.py            # -> docs/images/spatial_success.png + docs/spatial_per_task.md
 
 One row per recipe (the runs of `RECIPES`, which differ only in their training seed): a dot per
 run, and for two or more seeds their mean with a bar of +- one population std
 (`evaluation.table.seed_summary`, the same numbers as the README). Left panel: the suite's
 success rate, with the laptop (70%) and GPU (90%) targets of issues 13 and 12. Right panel: the
 per-task success of each recipe (mean over its runs), since the weak tasks are the same ones
-across recipes. The card (or "CPU") of each run comes from its results.json.
+across recipes. The card (or "CPU") of each run comes from its results.json. The same per-task
+numbers, with their spread and the gap to the scripted experts (100% on every task,
+docs/expert_success.md), go to a markdown table.
 """
 from __future__ import annotations
 
@@ -74,10 +76,11 @@ def summarize(recipes=RECIPES, root: str = RESULTS) -> List[Dict]:
   rows = []
   for label, dirs in recipes:
     runs = load(dirs, root)
-    per_task = np.mean([[t["success_rate"] for t in r["tasks"]] for r in runs], axis=0)
+    by_task = np.array([[t["success_rate"] for t in r["tasks"]] for r in runs])  # [runs, tasks]
     rows.append({"label": label, "rates": [float(r["success_rate"]) for r in runs],
                  "summary": table.seed_summary(runs), "cards": sorted({_card(r) for r in runs}),
-                 "per_task": per_task})
+                 "per_task": by_task.mean(0), "per_task_std": by_task.std(0),
+                 "task_names": [t["name"] for t in runs[0]["tasks"]]})
   return rows
 
 
@@ -123,12 +126,38 @@ def figure(rows: List[Dict], path: str) -> None:
   figures.save(fig, path)
 
 
+def per_task_table(rows: List[Dict]) -> str:
+  """Markdown: a row per recipe, a column per task (mean % over the recipe's runs, +- population std
+  for two or more), then the suite's mean and the largest gap to the experts' 100%."""
+  names = rows[0]["task_names"]
+  head = ["recipe", "runs", *[f"{i} {n}" for i, n in enumerate(names)], "suite", "largest gap to the experts"]
+  lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+  for r in rows:
+    cells = [f"{round(100 * m)}" + (f" ± {round(100 * s)}" if r["summary"]["n"] > 1 else "")
+             for m, s in zip(r["per_task"], r["per_task_std"])]
+    worst = int(np.argmin(r["per_task"]))
+    lines.append("| " + " | ".join([r["label"], f"{r['summary']['n']} ({', '.join(r['cards'])})", *cells,
+                                    table.format_mean_spread(r["summary"]),
+                                    f"{100 - round(100 * r['per_task'][worst])} points (task {worst})"]) + " |")
+  lines.append("| scripted experts | 50 inits | " + " | ".join(["100"] * len(names)) + " | 100% | 0 |")
+  return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> None:
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--out", default=os.path.join(REPO, "docs", "images", "spatial_success.png"))
+  p.add_argument("--md", default=os.path.join(REPO, "docs", "spatial_per_task.md"))
   args = p.parse_args(argv)
   rows = summarize()
   figure(rows, args.out)
+  with open(args.md, "w") as f:
+    f.write("# MJX spatial success per task, every committed recipe\n\n"
+            "Written by `python docs/make_results_figure.py` from the results files of `RECIPES` (the rows of\n"
+            "`docs/images/spatial_success.png`): success % per task, the mean over the recipe's runs (training\n"
+            "seeds), +- the population std where there are two or more; 50 seed-0 inits per task and run.\n"
+            "The scripted experts that made the demos succeed on every init of every task.\n\n"
+            + per_task_table(rows))
+  print(f"wrote {args.md}")
   for r in rows:
     print(f"{r['label']:<28} {table.format_mean_spread(r['summary']):>14}  n={r['summary']['n']}  {', '.join(r['cards'])}")
   print(f"wrote {args.out}")

@@ -125,6 +125,14 @@ def test_the_results_figure_is_built_from_the_committed_results_files(tmp_path):
   trained = next(r for r in rows if r["label"].endswith("(trained params)"))
   assert trained["rates"] == [266 / 500, 175 / 500, 244 / 500]  # 45.7% ± 7.8
   assert abs(trained["summary"]["std"] - 0.0775342218) < 1e-9
+  # The per-task table: a row per recipe, its cells the per-task means of its runs, and the experts' 100.
+  md = mod.per_task_table(rows).splitlines()
+  assert len(md) == 2 + len(rows) + 1 and md[-1].startswith("| scripted experts |")
+  cells = [c.strip() for c in md[2].strip("|").split("|")]
+  assert cells[0] == rows[0]["label"] and cells[1] == "3 (CPU)" and cells[12] == "50.5 ± 3.2"
+  assert [float(c.split(" ± ")[0]) for c in cells[2:12]] == [round(100 * m) for m in rows[0]["per_task"]]
+  worst = min(range(10), key=lambda i: rows[0]["per_task"][i])
+  assert cells[13] == f"{100 - round(100 * rows[0]['per_task'][worst])} points (task {worst})"
   out = tmp_path / "fig.png"
   mod.figure(rows, str(out))
   assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
