@@ -80,8 +80,8 @@ def test_in_memory_demos_are_generated_once_and_reused(tmp_path, monkeypatch):
 
 def test_demos_beyond_the_tables_build_each_shifted_env_once(monkeypatch):
   """More demos per task than the 50 init states of a table come from envs with shifted seeds.
-  Building (and so compiling) such an env once per task, not once per suite, cost an H100 run of
-  1500 spatial demos ~12 s per extra batch (`benchmarks/results/mjx_spatial_small_3k_ep150_seed1_h100/`)."""
+  A new expert for such an env per task (so its rollout traced and compiled again), not one per
+  suite, cost an H100 run of 1500 spatial demos ~12 s per extra batch (`benchmarks/results/mjx_spatial_small_3k_ep150_seed1_h100/`)."""
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import generate
   from ddvla_jax.envs import suite as suite_lib
@@ -95,9 +95,10 @@ def test_demos_beyond_the_tables_build_each_shifted_env_once(monkeypatch):
     def max_steps(self, tids):
       return np.full(len(tids), 10)
 
-  made = []
+  made, experts = [], []
   monkeypatch.setattr(suite_lib, "make_env", lambda s, p, image_size, seed: made.append(seed) or FakeEnv(seed))
-  monkeypatch.setattr(expert_lib, "Expert", lambda env: ("expert", env.seed))
+  # A new Expert is a new compiled rollout (envs.expert keys its jitted functions by the expert).
+  monkeypatch.setattr(expert_lib, "Expert", lambda env: experts.append(env.seed) or ("expert", env.seed))
 
   def episodes(env, expert, task_id, init_ids, progress=None):
     assert expert == ("expert", env.seed)  # each env is run with its own expert
@@ -106,6 +107,7 @@ def test_demos_beyond_the_tables_build_each_shifted_env_once(monkeypatch):
   monkeypatch.setattr(generate, "_episodes_for_task", episodes)
   eps = list(generate._iter_episodes("spatial", 10, 1, 8, progress=False))
   assert sorted(made) == [1, 1 + 7919, 1 + 2 * 7919], made  # the table's env + two shifted ones, once each
+  assert sorted(experts) == sorted(made), experts  # and one expert each
   assert len(eps) == 30
   # Task by task, the table's inits first, then the shifted envs' (the data is the same as before).
   assert [(e["seed"], e["init"]) for e in eps[:10]] == [(1, i) for i in range(4)] + [(7920, i) for i in range(4)] + [(15839, 0), (15839, 1)]

@@ -81,8 +81,9 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
     bar = tqdm(total=env.num_tasks, desc=f"mjx {suite} demos", unit="task",
                bar_format="{l_bar}{bar}| {n:.1f}/{total} tasks [{elapsed}<{remaining}{postfix}]")
   kept = 0
-  # Init states beyond the 50 of the table come from envs with shifted seeds, each built (and its
-  # expert rollout compiled) once for the whole suite: per task, that cost ~12 s per extra batch on an H100.
+  # Init states beyond the 50 of the table come from envs with shifted seeds, each with its expert
+  # built once for the whole suite: a new expert per task is a new traced and compiled rollout
+  # (envs.expert keys its jitted functions by the expert), ~12 s per extra batch on an H100.
   shifted = {0: (env, expert)}
 
   def env_at(seed_off):
