@@ -68,6 +68,22 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
   assert r1["compile_cache_hit"] in (True, False)  # the results say whether their rollout came from the cache
 
 
+def test_eval_writes_its_results_before_the_videos(workdir, tmp_path, env_vars):
+  """A GPU eval cut while it wrote its figure lost a finished 500-episode rollout (2026-12-22,
+  benchmarks/results/mjx_spatial_small_3k_ep150_seed1_h100/): the results file now comes first, so
+  a failure (or a timeout) in the videos or the figure keeps it. The rollout is the test above's
+  program (same flags), loaded from the session's compile cache."""
+  from ddvla_jax.evaluation import results as results_lib
+  (tmp_path / "r").write_text("a file where the videos' folder would go")  # --out=DIR/r.json films into DIR/r/
+  p = run_module("ddvla_jax.eval", f"--workdir={workdir}", *EVAL_ARGS, f"--out={tmp_path / 'r.json'}", "--nofigure",
+                 "--video", "--videos_per_task=1", env=env_vars, check=False)
+  assert p.returncode == 2, (p.stdout[-1500:], p.stderr[-3000:])
+  err = p.stderr.strip().splitlines()[-1]
+  assert err.startswith("error: ") and str(tmp_path / "r") in err, p.stderr[-2000:]  # one line naming the path
+  r = results_lib.read_results(str(tmp_path / "r.json"))
+  assert r["episodes"] == 4 and r["workdir"] == str(workdir) and f"wrote {tmp_path / 'r.json'}" in p.stdout
+
+
 @pytest.mark.slow  # two evals (the second from the compile cache): ~40 s more than the test above
 def test_eval_reruns_give_the_same_results(workdir, tmp_path, env_vars):
   from ddvla_jax.evaluation import results as results_lib

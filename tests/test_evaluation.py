@@ -231,3 +231,23 @@ def test_eval_clis_ask_xla_for_deterministic_gpu_ops_before_running(cli, determi
   monkeypatch.setattr(eval_flags, "DETERMINISTIC", types.SimpleNamespace(value=deterministic))  # as parsed
   mod.cli_main(["eval"])
   assert ("--xla_gpu_deterministic_ops=true" in seen["flags"]) == deterministic, seen
+
+
+def test_a_late_determinism_request_warns_and_records_false(monkeypatch, capsys):
+  # An in-process caller that started jax before the eval CLI: the flag would be ignored, so it is
+  # not set, a warning says so, and the results would record False.
+  import types
+  from ddvla_jax import _xla_flags
+  from ddvla_jax.evaluation import flags as eval_flags
+  monkeypatch.setenv("XLA_FLAGS", "")
+  monkeypatch.setattr(_xla_flags, "_backends_started", lambda: True)
+  monkeypatch.setattr(eval_flags, "DETERMINISTIC", types.SimpleNamespace(value=True))
+  import jax
+  for backend, warned in (("cpu", False), ("gpu", True)):  # CPU evals reproduce anyway: no warning there
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    assert eval_flags.request_determinism() is False
+    assert os.environ["XLA_FLAGS"] == "" and eval_flags.deterministic_ops() is False
+    err = capsys.readouterr().err
+    assert err.startswith("warning: --xla_gpu_deterministic_ops=true asked for after jax started") == warned, err
+    assert ("not deterministic" in err) == warned, err
+

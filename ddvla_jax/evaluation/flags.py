@@ -136,10 +136,18 @@ def flags_parser(argv: Sequence[str]) -> List[str]:
 
 def request_determinism() -> bool:
   """Called by both CLIs before jax starts a backend: asks XLA for deterministic GPU ops under
-  --deterministic (the default). Returns whether they are in effect (the results record it)."""
+  --deterministic (the default). Returns whether they are in effect; when jax started a backend
+  first (an in-process caller), they are not, and a warning says so."""
   from ddvla_jax import _xla_flags
   if DETERMINISTIC.value:
-    _xla_flags.set_default(_xla_flags.DETERMINISTIC_OPS, "true")
+    try:
+      _xla_flags.set_default(_xla_flags.DETERMINISTIC_OPS, "true")
+    except RuntimeError as e:  # an in-process caller started jax first: record the truth, and say so
+      import jax
+      if jax.default_backend() != "cpu":  # (CPU evals reproduce without the flag: nothing to warn about)
+        print(f"warning: {e}; this eval's GPU ops are not deterministic (set XLA_FLAGS before jax starts)",
+              file=sys.stderr)
+      return False
   return deterministic_ops()
 
 

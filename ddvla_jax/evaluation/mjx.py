@@ -21,7 +21,7 @@ import datetime
 import os
 import sys
 import time
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Callable, Dict, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -55,13 +55,16 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                    replan: Optional[int] = None, max_steps: Optional[int] = None, image_size: Optional[int] = None,
                    out_dir: Optional[str] = None, video: bool = False, videos_per_task: int = 2,
                    figure: bool = True, token_freq: Optional[np.ndarray] = None,
-                   decode_stats: bool = False, progress: bool = True, compile_only: bool = False) -> Dict[str, Any]:
+                   decode_stats: bool = False, progress: bool = True, compile_only: bool = False,
+                   on_results: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
   """Runs every (task, init state) of `suite` in one batch; returns the results dict.
 
   compile_only: compile the rollout and return {"suite", "compile_time_s", "compile_cache_hit"}
   without running it (the results' `compile_cache_hit` says whether a program came from the cache).
 
   decode_stats: add `result["decode_stats"]` (`_decode_stats`).
+  on_results: called with the results dict as soon as it is complete, before the videos and the
+    figure are written (the CLI writes the results file there: a failure or a cut later keeps it).
   progress: a bar over the control steps of the batched rollout (episodes done / succeeded).
 
   image_size: env render size (default: `policy.source_image_size`, else the model's, at least 32).
@@ -157,6 +160,8 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
             "xla_deterministic_ops": eval_flags.deterministic_ops()}
   if decode_stats:
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
+  if on_results is not None:
+    on_results(result)
   if out_dir:  # the folder is made only for what is written into it (videos, figure)
     if film:
       _write_videos(np.asarray(jax.device_get(out["frames"])), film, success,
@@ -246,16 +251,19 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
     tag = s + (f"_{_PERTURBATION.value}" if _PERTURBATION.value else "")
     out_dir, path = eval_flags.output_paths(eval_flags.OUT.value if len(suites) == 1 and eval_flags.OUT.value else
                                             os.path.join(out_root, f"{tag}_step{policy.step}"))
-    r = evaluate_suite(policy, s, perturbation=_PERTURBATION.value, task_ids=task_ids,
-                       episodes_per_task=eval_flags.EPISODES.value, seed=eval_flags.SEED.value,
-                       replan=eval_flags.REPLAN.value, max_steps=eval_flags.MAX_STEPS.value, out_dir=out_dir,
-                       video=eval_flags.VIDEO.value, videos_per_task=eval_flags.VIDEOS_PER_TASK.value,
-                       figure=_FIGURE.value, token_freq=freq, decode_stats=_DECODE_STATS.value)
-    r["workdir"] = os.path.abspath(workdir)
-    results_lib.write_results(path, r)
-    print(format_table(r))
-    print(f"wrote {path}")
-    results[s] = r
+
+    def keep(r, path=path):  # written before the videos and the figure: a cut or failure there keeps it
+      r["workdir"] = os.path.abspath(workdir)
+      results_lib.write_results(path, r)
+      print(format_table(r))
+      print(f"wrote {path}", flush=True)
+
+    results[s] = evaluate_suite(policy, s, perturbation=_PERTURBATION.value, task_ids=task_ids,
+                                episodes_per_task=eval_flags.EPISODES.value, seed=eval_flags.SEED.value,
+                                replan=eval_flags.REPLAN.value, max_steps=eval_flags.MAX_STEPS.value, out_dir=out_dir,
+                                video=eval_flags.VIDEO.value, videos_per_task=eval_flags.VIDEOS_PER_TASK.value,
+                                figure=_FIGURE.value, token_freq=freq, decode_stats=_DECODE_STATS.value,
+                                on_results=keep)
   if len(suites) > 1:
     summary = {"suites": results, "success_rate": float(np.mean([r["success_rate"] for r in results.values()]))}
     path = results_lib.write_results(os.path.join(out_root, f"all_step{policy.step}.json"), summary)
@@ -295,6 +303,6 @@ def cli_main(argv: Sequence[str]) -> None:
   try:
     eval_flags.request_determinism()  # before anything starts a backend: XLA reads its flags once
     run(argv)
-  except (EvalError, checkpoints.CheckpointError, ValueError, FileNotFoundError, RuntimeError) as e:
+  except (EvalError, checkpoints.CheckpointError, ValueError, OSError, RuntimeError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
