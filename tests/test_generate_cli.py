@@ -78,16 +78,18 @@ def test_in_memory_demos_are_generated_once_and_reused(tmp_path, monkeypatch):
   assert len(calls) == 2
 
 
-def test_demos_beyond_the_tables_build_each_shifted_env_once(monkeypatch):
-  """More demos per task than the 50 init states of a table come from envs with shifted seeds.
-  A new expert for such an env per task (so its rollout traced and compiled again), not one per
-  suite, cost an H100 run of 1500 spatial demos ~12 s per extra batch (`benchmarks/results/mjx_spatial_small_3k_ep150_seed1_h100/`)."""
+def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch):
+  """More demos per task than the 50 init states of a table come from the tables of shifted seeds.
+  One env per (task, extra seed), each with its own expert (a new compiled rollout), cost an H100 run
+  of 1500 spatial demos ~12 s per extra batch of 50 (`benchmarks/results/mjx_spatial_small_3k_ep150_seed1_h100/`):
+  now the seeds' tables are stacked in one env, whose expert runs all of a task's inits in one batch,
+  and only inits the expert failed are made up from a further seed's env, built once for the suite."""
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import generate
   from ddvla_jax.envs import suite as suite_lib
 
   class FakeEnv:
-    num_tasks, num_inits, task_names = 3, 4, ("a", "b", "c")
+    num_tasks, task_names = 3, ("a", "b", "c")
 
     def __init__(self, seed):
       self.seed = seed
@@ -95,20 +97,38 @@ def test_demos_beyond_the_tables_build_each_shifted_env_once(monkeypatch):
     def max_steps(self, tids):
       return np.full(len(tids), 10)
 
-  made, experts = [], []
+  made, experts, batches = [], [], []
   monkeypatch.setattr(suite_lib, "make_env", lambda s, p, image_size, seed: made.append(seed) or FakeEnv(seed))
-  # A new Expert is a new compiled rollout (envs.expert keys its jitted functions by the expert).
   monkeypatch.setattr(expert_lib, "Expert", lambda env: experts.append(env.seed) or ("expert", env.seed))
 
   def episodes(env, expert, task_id, init_ids, progress=None):
     assert expert == ("expert", env.seed)  # each env is run with its own expert
-    return [{"task": task_id, "seed": env.seed, "init": int(i)} for i in init_ids], np.ones(len(init_ids), bool)
+    batches.append((task_id, env.seed, len(init_ids)))
+    ok = np.array([not (isinstance(env.seed, tuple) and i % 7 == 0) for i in init_ids])  # stacked: 18 of 120 fail
+    return [{"task": task_id, "seed": env.seed, "init": int(i)} for i, k in zip(init_ids, ok) if k], ok
 
   monkeypatch.setattr(generate, "_episodes_for_task", episodes)
-  eps = list(generate._iter_episodes("spatial", 10, 1, 8, progress=False))
-  assert sorted(made) == [1, 1 + 7919, 1 + 2 * 7919], made  # the table's env + two shifted ones, once each
-  assert sorted(experts) == sorted(made), experts  # and one expert each
-  assert len(eps) == 30
-  # Task by task, the table's inits first, then the shifted envs' (the data is the same as before).
-  assert [(e["seed"], e["init"]) for e in eps[:10]] == [(1, i) for i in range(4)] + [(7920, i) for i in range(4)] + [(15839, 0), (15839, 1)]
-  assert [e["task"] for e in eps] == [0] * 10 + [1] * 10 + [2] * 10
+  eps = list(generate._iter_episodes("spatial", 120, 1, 8, progress=False))
+  stacked, fourth = (1, 1 + 7919, 1 + 2 * 7919), 1 + 3 * 7919
+  assert made == [stacked, fourth] and experts == made  # one env of three tables, one more for the failures
+  assert batches == [(t, s, n) for t in range(3) for s, n in ((stacked, 120), (fourth, 18))]
+  assert [e["task"] for e in eps] == [0] * 120 + [1] * 120 + [2] * 120
+  first = eps[:120]
+  assert [e["init"] for e in first[:102]] == [i for i in range(120) if i % 7]
+  assert [(e["seed"], e["init"]) for e in first[102:]] == [(fourth, i) for i in range(18)]
+  # Up to 50 demos per task: one table, the env of that seed alone (as the laptop recipe always made).
+  made.clear()
+  assert len(list(generate._iter_episodes("spatial", 50, 1, 8, progress=False))) == 150 and made == [1]
+
+
+def test_stacked_init_tables_are_the_tables_of_their_seeds():
+  from ddvla_jax.envs import suite as suite_lib
+  one = suite_lib.Env("spatial", seed=1, render=False)
+  other = suite_lib.Env("spatial", seed=7920, render=False)
+  both = suite_lib.Env("spatial", seed=(1, 7920), render=False)
+  assert both.num_inits == 100 and both.seeds == (1, 7920) and one.num_inits == 50
+  np.testing.assert_array_equal(both._init_qpos[:, :50], one._init_qpos)
+  np.testing.assert_array_equal(both._init_qpos[:, 50:], other._init_qpos)
+  np.testing.assert_array_equal(both._init_body_pos[:, 50:], other._init_body_pos)
+  with pytest.raises(ValueError, match="init_ids"):
+    both.reset(None, np.array([0]), np.array([100]))

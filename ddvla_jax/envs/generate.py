@@ -63,14 +63,23 @@ def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation=
     yield from _iter_suite_episodes(name, episodes_per_task, rng_seed, image_size, perturbation, progress, stats)
 
 
+SEED_STRIDE = 7919   # init seed of the k-th table of 50 inits beyond the first: rng_seed + SEED_STRIDE * k
+MAX_BATCH = 200      # inits per expert batch (a 128 px batch records ~30 MB of frames per episode)
+
+
 def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress, stats):
+  """Per task, inits 0..E-1 of the stacked tables of seeds rng_seed + SEED_STRIDE * k (k < ceil(E / 50),
+  one env, so one compiled expert rollout and batches of up to MAX_BATCH inits), then, for inits
+  the expert failed, the tables of further seeds until E demos are kept."""
   import jax
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import suite as suite_lib
-  env = suite_lib.make_env(suite, perturbation, image_size=image_size, seed=rng_seed)
+  from ddvla_jax.envs.tasks import NUM_INITS
+  n_tables = -(-episodes_per_task // NUM_INITS)
+  seeds = tuple(rng_seed + SEED_STRIDE * k for k in range(n_tables))
+  env = suite_lib.make_env(suite, perturbation, image_size=image_size, seed=seeds[0] if n_tables == 1 else seeds)
   expert = expert_lib.Expert(env)
-  n_init = env.num_inits
-  bar, tick = None, None
+  bar = None
   if progress:
     from tqdm import tqdm
     backend = jax.default_backend()
@@ -81,39 +90,45 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
     bar = tqdm(total=env.num_tasks, desc=f"mjx {suite} demos", unit="task",
                bar_format="{l_bar}{bar}| {n:.1f}/{total} tasks [{elapsed}<{remaining}{postfix}]")
   kept = 0
-  # Init states beyond the 50 of the table come from envs with shifted seeds, each with its expert
-  # built once for the whole suite: a new expert per task is a new traced and compiled rollout
-  # (envs.expert keys its jitted functions by the expert), ~12 s per extra batch on an H100.
-  shifted = {0: (env, expert)}
+  # The extra seeds' envs, each with its expert built once for the suite: a new expert is a new traced
+  # and compiled rollout (envs.expert keys its jitted functions by the expert), ~12 s on an H100.
+  extra = {}
 
-  def env_at(seed_off):
-    if seed_off not in shifted:
-      e = suite_lib.make_env(suite, perturbation, image_size=image_size, seed=rng_seed + 7919 * seed_off)
-      shifted[seed_off] = (e, expert_lib.Expert(e))
-    return shifted[seed_off]
+  def env_at(k):
+    if k not in extra:
+      e = suite_lib.make_env(suite, perturbation, image_size=image_size, seed=rng_seed + SEED_STRIDE * k)
+      extra[k] = (e, expert_lib.Expert(e))
+    return extra[k]
 
   for t in range(env.num_tasks):
-    done = 0
-    seed_off = 0
+    limit = int(np.max(env.max_steps(np.full((1,), t, np.int32))))
+    batches = [(env, expert, np.arange(a, min(a + MAX_BATCH, episodes_per_task)))
+               for a in range(0, episodes_per_task, MAX_BATCH)]
+    done, k, i = 0, n_tables, 0
     while done < episodes_per_task:
-      e, ex = env_at(seed_off)
-      want = min(n_init, episodes_per_task - done)
-      limit = int(np.max(e.max_steps(np.full((1,), t, np.int32))))
-      if bar is not None and seed_off == 0:
-        base = bar.n
-        tick = lambda k, base=base, limit=limit: bar.update(base + k / limit - bar.n)
-      eps, succ = _episodes_for_task(e, ex, t, np.arange(want), progress=tick if seed_off == 0 else None)
+      if i < len(batches):
+        e, ex, ids = batches[i]
+      else:  # inits the expert failed: as many more from the next seed's table
+        if k > n_tables + 4 and done == 0:
+          raise RuntimeError(f"expert never succeeds on {suite}/{env.task_names[t]}")
+        (e, ex), ids = env_at(k), np.arange(min(NUM_INITS, episodes_per_task - done))
+        k += 1
+      tick = None
+      if bar is not None:
+        base, span = bar.n, len(ids) / episodes_per_task / limit  # this batch's share of the task
+        tick = lambda steps, base=base, span=span: bar.update(min(base + steps * span, t + 1) - bar.n)
+      eps, succ = _episodes_for_task(e, ex, t, ids, progress=tick)
+      i += 1
       if stats is not None:
         stats.setdefault(env.task_names[t], []).extend(succ.tolist())
-      for ep in eps:
+      for ep in eps[:episodes_per_task - done]:
         done += 1
         kept += 1
         yield ep
       if bar is not None:
         bar.set_postfix_str(f"{kept} demos")
-      seed_off += 1
-      if seed_off > 4 and done == 0:
-        raise RuntimeError(f"expert never succeeds on {suite}/{env.task_names[t]}")
+    if bar is not None:
+      bar.update(t + 1 - bar.n)
   if bar is not None:
     bar.close()
 

@@ -56,7 +56,10 @@ class Env:
 
   def __init__(self, suite: str, perturbation: str | None = None, image_size: int = 128,
                cameras: Sequence[str] = ("agentview", "wrist"), render: bool = True,
-               instructions: dict | None = None, lang_index: int = 0, seed: int = 0):
+               instructions: dict | None = None, lang_index: int = 0, seed: int | Sequence[int] = 0):
+    """seed: the init tables' seed (0: the evaluation tables; the demos use 1), or several seeds,
+    whose 50-init tables are stacked: init i is init i % 50 of seed[i // 50] (more demos per task
+    in one batch, the same init states as one env per seed)."""
     if suite not in tasks_lib.SUITES:
       raise ValueError(f"unknown suite {suite!r}; expected one of {tasks_lib.SUITES}")
     if isinstance(cameras, str):
@@ -75,9 +78,13 @@ class Env:
     self.spec = spec
     self.image_size = int(image_size)
     self.cameras = cameras
-    self.seed = int(seed)
+    seeds = (int(seed),) if np.ndim(seed) == 0 else tuple(int(x) for x in seed)
+    if not seeds:
+      raise ValueError("seed: give one init-table seed or a non-empty sequence of them")
+    self.seeds = seeds
+    self.seed = seeds[0]
     self.num_tasks = len(spec.tasks)
-    self.num_inits = tasks_lib.NUM_INITS
+    self.num_inits = tasks_lib.NUM_INITS * len(seeds)
     self.task_names = [t.name for t in spec.tasks]
     self._instructions = [t.instruction for t in spec.tasks]
     if "lang" in self._perturbation:
@@ -152,7 +159,8 @@ class Env:
     suite_idx = tasks_lib.SUITES.index(self.suite_name)
     for t, task in enumerate(s.tasks):
       for i in range(N):
-        pos = layout_positions(s, task, _init_rng(self.seed, suite_idx, t, i), i, self.mirror)
+        seed, j = self.seeds[i // tasks_lib.NUM_INITS], i % tasks_lib.NUM_INITS
+        pos = layout_positions(s, task, _init_rng(seed, suite_idx, t, j), j, self.mirror)
         _check_overlaps(s, pos, f"{self.suite_name}/{task.name}/init{i}")
         q = q0.copy()
         for k, n in enumerate(free):
@@ -401,8 +409,10 @@ def _cached_env(suite, perturbation, image_size, cameras, render, seed):
 
 def make_env(suite: str, perturbation: str | None = None, image_size: int = 128,
              cameras: Sequence[str] = ("agentview", "wrist"), render: bool = True,
-             instructions: dict | None = None, seed: int = 0) -> Env:
+             instructions: dict | None = None, seed: int | Sequence[int] = 0) -> Env:
   """Builds (or returns the cached) env for a suite and OOD perturbation.
+
+  seed: the init tables' seed, or a sequence of seeds whose tables are stacked (`Env`).
 
   perturbation: None | 'lang' | 'vision' | 'layout' | '+'-joins (e.g. 'lang+vision').
   instructions: optional {task id or name: string} overriding instructions.
@@ -410,7 +420,8 @@ def make_env(suite: str, perturbation: str | None = None, image_size: int = 128,
   cams = (cameras,) if isinstance(cameras, str) else tuple(cameras)
   if instructions:
     return Env(suite, perturbation, image_size, cams, render=render, instructions=instructions, seed=seed)
-  return _cached_env(suite, perturbation, int(image_size), cams, bool(render), int(seed))
+  seed = int(seed) if np.ndim(seed) == 0 else tuple(int(x) for x in seed)  # (hashable for the cache)
+  return _cached_env(suite, perturbation, int(image_size), cams, bool(render), seed)
 
 
 def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int = 8,
