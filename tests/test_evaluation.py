@@ -251,3 +251,9 @@ def test_a_late_determinism_request_warns_and_records_false(monkeypatch, capsys)
     assert err.startswith("warning: --xla_gpu_deterministic_ops=true asked for after jax started") == warned, err
     assert ("not deterministic" in err) == warned, err
 
+
+
+def test_libero_results_record_whether_gpu_ops_were_deterministic(monkeypatch):
+  for flags, expected in (("", False), ("--xla_gpu_deterministic_ops=true", True)):
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    assert _run()["xla_deterministic_ops"] is expected

@@ -114,6 +114,8 @@ def summarize(suite: str, tasks: Dict[int, dict], episodes: Sequence[dict], poli
                 "env": protocol.env_seed},
       "decoder": policy_info.get("decoder", {}), "checkpoint_step": policy_info.get("checkpoint_step"),
       "device": _device_string(workers, policy_info.get("policy_server")), "workers": workers,
+      # (a policy server's own process decides for a remote policy: unknown here)
+      "xla_deterministic_ops": None if policy_info.get("policy_server") else eval_flags.deterministic_ops(),
       "date": datetime.datetime.now().isoformat(timespec="seconds"),
       # The settings a resume must match, then what they resolved to.
       "protocol": dict(dataclasses.asdict(protocol),
