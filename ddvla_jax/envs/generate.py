@@ -102,23 +102,22 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
 
   for t in range(env.num_tasks):
     limit = int(np.max(env.max_steps(np.full((1,), t, np.int32))))
-    batches = [(env, expert, np.arange(a, min(a + MAX_BATCH, episodes_per_task)))
-               for a in range(0, episodes_per_task, MAX_BATCH)]
-    done, k, i = 0, n_tables, 0
+    stacked = iter([(env, expert, np.arange(a, min(a + MAX_BATCH, episodes_per_task)))
+                    for a in range(0, episodes_per_task, MAX_BATCH)])
+    done, k = 0, n_tables
     while done < episodes_per_task:
-      if i < len(batches):
-        e, ex, ids = batches[i]
-      else:  # inits the expert failed: as many more from the next seed's table
+      batch = next(stacked, None)
+      if batch is None:  # inits the expert failed: as many more from the next seed's table
         if k > n_tables + 4 and done == 0:
           raise RuntimeError(f"expert never succeeds on {suite}/{env.task_names[t]}")
-        (e, ex), ids = env_at(k), np.arange(min(NUM_INITS, episodes_per_task - done))
+        batch = (*env_at(k), np.arange(min(NUM_INITS, episodes_per_task - done)))
         k += 1
+      e, ex, ids = batch
       tick = None
       if bar is not None:
         base, span = bar.n, len(ids) / episodes_per_task / limit  # this batch's share of the task
         tick = lambda steps, base=base, span=span: bar.update(min(base + steps * span, t + 1) - bar.n)
       eps, succ = _episodes_for_task(e, ex, t, ids, progress=tick)
-      i += 1
       if stats is not None:
         stats.setdefault(env.task_names[t], []).extend(succ.tolist())
       for ep in eps[:episodes_per_task - done]:

@@ -78,10 +78,7 @@ class Env:
     self.spec = spec
     self.image_size = int(image_size)
     self.cameras = cameras
-    seeds = (int(seed),) if np.ndim(seed) == 0 else tuple(int(x) for x in seed)
-    if not seeds:
-      raise ValueError("seed: give one init-table seed or a non-empty sequence of them")
-    self.seeds = seeds
+    self.seeds = seeds = _seeds(seed)
     self.seed = seeds[0]
     self.num_tasks = len(spec.tasks)
     self.num_inits = tasks_lib.NUM_INITS * len(seeds)
@@ -337,6 +334,14 @@ def _suite_spec(suite: str, perturbations: frozenset):
   return tasks_lib.apply_vision(spec) if "vision" in perturbations else spec
 
 
+def _seeds(seed) -> tuple:
+  """An init-table seed or a sequence of them -> a non-empty tuple of ints (Env's tables, the env cache's key)."""
+  seeds = (int(seed),) if np.ndim(seed) == 0 else tuple(int(x) for x in seed)
+  if not seeds:
+    raise ValueError("seed: give one init-table seed or a non-empty sequence of them")
+  return seeds
+
+
 def _init_rng(seed: int, suite_idx: int, task_id: int, init_id: int) -> np.random.Generator:
   """The generator of one init state: the same tables whichever tasks or inits a caller builds."""
   return np.random.default_rng([int(seed), int(suite_idx), int(task_id), int(init_id)])
@@ -420,8 +425,7 @@ def make_env(suite: str, perturbation: str | None = None, image_size: int = 128,
   cams = (cameras,) if isinstance(cameras, str) else tuple(cameras)
   if instructions:
     return Env(suite, perturbation, image_size, cams, render=render, instructions=instructions, seed=seed)
-  seed = int(seed) if np.ndim(seed) == 0 else tuple(int(x) for x in seed)  # (hashable for the cache)
-  return _cached_env(suite, perturbation, int(image_size), cams, bool(render), seed)
+  return _cached_env(suite, perturbation, int(image_size), cams, bool(render), _seeds(seed))
 
 
 def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int = 8,
