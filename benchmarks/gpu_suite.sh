@@ -4,7 +4,8 @@
 #
 #   bash benchmarks/gpu_suite.sh env         # env_throughput: rendered + physics-only, B in {64,512,1024,4096}
 #   bash benchmarks/gpu_suite.sh train_eval  # small trained on MJX spatial demos + full-suite eval (mjx_train_eval.sh)
-#        (SEEDS="1 2": one run per training seed, back to back, each in its own workdir and $OUT/seedN/)
+#        (SEEDS="1 2": one run per training seed, back to back, each in its own workdir and $OUT/seedN/;
+#         PARALLEL=1: side by side on the one GPU, the demos made once)
 #        (EVAL=0 / TRAIN=0: train only / evaluate only, two calls on one held machine: docs/gpu_recipe.md)
 #   bash benchmarks/gpu_suite.sh latency     # decode, decode_batch, decode_extra and policy in one go (~16 min: over one call's limit)
 #   bash benchmarks/gpu_suite.sh decode      # 7B decode-only latency per chunk (Policy._infer, no towers), B=1 (<4 min)
@@ -90,25 +91,47 @@ case "$PART" in
     step 80 render_micro python3 benchmarks/env_throughput.py --mode render --batch 512 4096 \
       --renderers unrolled major --out "$OUT/render.json" ;;
   train_eval)
-    # SEEDS="1 2": one run per training seed, back to back in this call (each in its own workdir
-    # $WD_seedN and $OUT/seedN/, each with TRAIN_TIMEOUT / EVAL_TIMEOUT): with a warm compile
-    # cache a 3000-step `small` spatial run is ~4 min, so one call holds two (docs/gpu_recipe.md).
+    # SEEDS="1 2": one run per training seed, each in its own workdir $WD_seedN and $OUT/seedN/, each
+    # with TRAIN_TIMEOUT / EVAL_TIMEOUT; back to back in this call, or with PARALLEL=1 side by side on
+    # the one GPU: the call then pays its fixed costs once (the demos, made by the first run while the
+    # others wait on the cache's lock; the start-ups and compiles, at the same time; the eval compiled
+    # ahead once), and `small` at batch 64 leaves the GPU idle between its short steps. Each run gets
+    # 0.9 / n of the GPU memory (XLA_PYTHON_CLIENT_MEM_FRACTION) instead of XLA's 75%.
     # (mjx_train_eval.sh's SEED sets config.seed and the workdir suffix.)
-    for s in ${SEEDS:-default}; do
+    seeds=(${SEEDS:-default}); n=${#seeds[@]}
+    parallel=0; [ "${PARALLEL:-0}" = 1 ] && [ "$n" -gt 1 ] && parallel=1
+    mem=(); [ $parallel = 1 ] && mem=(XLA_PYTHON_CLIENT_MEM_FRACTION=$(awk -v n="$n" 'BEGIN { printf "%.2f", 0.9 / n }'))
+    pids=(); first=1
+    for s in "${seeds[@]}"; do
       sub=$OUT; name=mjx_train_eval; seed=""
       if [ "$s" != default ]; then sub=$OUT/seed$s; name=mjx_train_eval_seed$s; seed=$s; mkdir -p "$sub"; fi
+      # PREWARM_EVAL=1 (default here): the eval's rollout compiles in a second process while the model
+      # trains; side by side, only the first run's (the seeds' evals are one program, in the compile cache).
+      prewarm=${PREWARM_EVAL:-1}; [ $parallel = 1 ] && [ $first = 0 ] && prewarm=0; first=0
       # (env, not a prefix on `step`: a prefix would also change $OUT inside step and pack)
       # EMA 0.999 (EMA=0: none), and both the EMA and the trained params evaluated (WEIGHTS): the EMA
       # never changes the training, so each run is a paired comparison (mini, two seeds: +11.8 and -6.8 points, a tie).
-      # PREWARM_EVAL=1 (default here): the eval's rollout compiles in a second process while the model trains.
       # EVAL_STEPS="1000 2000 3000" KEEP=6: evaluate several checkpoints of the schedule (`small` overfits
       # 500 demos: 64.0% at step 2000, 50.6% at step 6000 of a longer schedule).
-      step 570 $name env OUT="$sub" SEED="$seed" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
-        WEIGHTS="${WEIGHTS-ema params}" PREWARM_EVAL="${PREWARM_EVAL:-1}" PREWARM_TIMEOUT="${PREWARM_TIMEOUT:-300}" \
-        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=8 --config.optim.warmup_steps=200 --config.train.save_every=500 --config.train.keep=${KEEP:-3} --config.optim.ema_decay=${EMA:-0.999} ${TRAIN_ARGS:-}" \
-        bash benchmarks/mjx_train_eval.sh
-      tail -5 "$OUT/$name.log"
-    done ;;
+      cmd=(env "${mem[@]}" OUT="$sub" SEED="$seed" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
+        WEIGHTS="${WEIGHTS-ema params}" PREWARM_EVAL="$prewarm" PREWARM_TIMEOUT="${PREWARM_TIMEOUT:-300}" \
+        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=$(( 8 / n > 1 ? 8 / n : 2 )) --config.optim.warmup_steps=200 --config.train.save_every=500 --config.train.keep=${KEEP:-3} --config.optim.ema_decay=${EMA:-0.999} ${TRAIN_ARGS:-}" \
+        bash benchmarks/mjx_train_eval.sh)
+      if [ $parallel = 1 ]; then
+        echo "=== $name $(date +%T) (side by side)"
+        ( timeout 570 "${cmd[@]}" > "$OUT/$name.log" 2>&1; echo "rc=$?" >> "$OUT/$name.log" ) &
+        pids+=($!)
+      else
+        step 570 "$name" "${cmd[@]}"
+        tail -5 "$OUT/$name.log"
+      fi
+    done
+    if [ $parallel = 1 ]; then
+      # Pack every 30 s while they run (a call cut at its limit still returns what they wrote).
+      while kill -0 "${pids[@]}" 2>/dev/null; do sleep "${PACK_EVERY:-30}"; pack; done
+      wait
+      for s in "${seeds[@]}"; do echo "--- seed $s"; tail -5 "$OUT/mjx_train_eval_seed$s.log"; done
+    fi ;;
   latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train)
     C="--compile-cache $JAX_COMPILATION_CACHE_DIR"
     D="python3 benchmarks/decode_latency.py --append $C --out $OUT/decode_latency.json --md $OUT/decode_latency.md"

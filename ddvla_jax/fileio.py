@@ -1,4 +1,5 @@
-"""Crash-safe file writes: the one place that writes a file through a temp file and a rename.
+"""Crash-safe file writes: the one place that writes a file through a temp file and a rename,
+and the one inter-process lock (`exclusive`) for a cache that several runs on a machine share.
 
 A reader (or a restart after a kill) sees either the old file or the new
 one, never a torn write. The temp file is made by `tempfile.mkstemp`, which
@@ -8,9 +9,11 @@ caches and benchmark results stay readable by others.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import tempfile
-from typing import BinaryIO, Callable, Union
+from typing import BinaryIO, Callable, Iterator, Union
 
 Data = Union[str, bytes, Callable[[BinaryIO], object]]
 
@@ -58,3 +61,21 @@ def atomic_write(path: str, data: Data) -> None:
     if os.path.exists(tmp):
       os.remove(tmp)
     raise
+
+
+@contextlib.contextmanager
+def exclusive(path: str) -> Iterator[None]:
+  """Holds an exclusive lock on the file `path` (made if absent) for the block's duration.
+
+  For a cache that two runs on one machine may fill at once (e.g. two training seeds started
+  together on one GPU): the second waits for the first, then finds the cache made. `flock`
+  locks belong to the open file, so two threads of one process exclude each other too, and
+  the kernel drops the lock when its holder dies (a killed run leaves no stale lock).
+  """
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, "a") as f:
+    fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+    try:
+      yield
+    finally:
+      fcntl.flock(f.fileno(), fcntl.LOCK_UN)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from ddvla_jax import checkpoints, compile_cache, decoding, sharding, text, train_step as ts
+from ddvla_jax import checkpoints, compile_cache, decoding, fileio, sharding, text, train_step as ts
 from ddvla_jax.data.spec import ACTION_DIM
 from ddvla_jax.models import vit as vit_lib
 from ddvla_jax.models import vla as vla_lib
@@ -125,13 +125,15 @@ def resolve_data(cfg):
       return gen()  # each host makes its own (check_hosts_agree refuses copies that differ); no cache
     return generate.cached_episodes(out + "_npz", gen)
   done = os.path.join(out, "COMPLETE")
-  if jax.process_index() == 0 and not os.path.exists(done):
-    from ddvla_jax.data import rlds
-    logging.info("generating MJX demos for suite %r into %s (once; cached)", cfg.data.suite, out)
-    rlds.write_episodes(out, gen(), name=_mjx_dataset_name(cfg), image_size=cfg.data.render_size,
-                        overwrite=True)
-    with open(done, "w") as f:
-      f.write("ok\n")
+  if jax.process_index() == 0:
+    with fileio.exclusive(out + ".lock"):  # another run making the same demos: wait, then read them
+      if not os.path.exists(done):
+        from ddvla_jax.data import rlds
+        logging.info("generating MJX demos for suite %r into %s (once; cached)", cfg.data.suite, out)
+        rlds.write_episodes(out, gen(), name=_mjx_dataset_name(cfg), image_size=cfg.data.render_size,
+                            overwrite=True)
+        with open(done, "w") as f:
+          f.write("ok\n")
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils
     multihost_utils.sync_global_devices("mjx_demos")

@@ -469,6 +469,56 @@ def test_gpu_suite_train_eval_runs_one_seed_after_another_in_their_own_folders(t
           "./seed2/train_metrics.jsonl"} <= names, sorted(names)
 
 
+def _slow_train_shim(tmp_path):
+  """benchmarks/mjx_train_eval.sh in tmp_path, and a `python3` stand-in (returns its bin dir and
+  log): its train writes meta/ at its start, logs "train started WD mem=FRACTION", takes 2 s and
+  logs "train ended WD"; any other call logs its argv."""
+  import shutil
+  (tmp_path / "benchmarks").mkdir()
+  shutil.copy(os.path.join(ROOT, "benchmarks", "mjx_train_eval.sh"), tmp_path / "benchmarks")
+  shim, log = tmp_path / "bin", tmp_path / "calls.txt"
+  shim.mkdir()
+  (shim / "python3").write_text(f"""#!/bin/bash
+case "$*" in
+  *ddvla_jax.train*) wd=$(printf '%s\\n' "$@" | sed -n 's/^--workdir=//p'); mkdir -p "$wd/meta"
+    touch "$wd/meta/policy.json"; echo '{{"step": 1, "loss": 1.0}}' > "$wd/metrics.jsonl"
+    echo "train started $wd mem=$XLA_PYTHON_CLIENT_MEM_FRACTION" >> {log}; sleep 2; echo "train ended $wd" >> {log} ;;
+  *) echo "$*" >> {log} ;;
+esac
+""")
+  (shim / "python3").chmod(0o755)
+  return shim, log
+
+
+def test_gpu_suite_train_eval_runs_parallel_seeds_side_by_side_on_one_gpu(tmp_path):
+  """PARALLEL=1 SEEDS="0 2": both seeds train at once (one call pays the fixed costs once: the demos,
+  made by the first and read by the second, the start-up, the eval compile), each in its own workdir
+  and seedN/ folder, each process held to its share of GPU memory, and the eval compiled ahead only once."""
+  import subprocess
+  import tarfile
+  shim, log = _slow_train_shim(tmp_path)
+  env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"),
+             JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jaxcache"), WD=str(tmp_path / "wd"), WEIGHTS="",
+             SEEDS="0 2", PARALLEL="1")
+  env.pop("XLA_PYTHON_CLIENT_MEM_FRACTION", None)
+  r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_suite.sh"), "train_eval"], cwd=tmp_path,
+                     env=env, capture_output=True, text=True, timeout=60)
+  assert r.returncode == 0, r.stdout + r.stderr
+  calls = log.read_text().splitlines()
+  starts = [i for i, c in enumerate(calls) if c.startswith("train started ")]
+  ends = [i for i, c in enumerate(calls) if c.startswith("train ended ")]
+  assert len(starts) == len(ends) == 2 and max(starts) < min(ends), calls  # side by side, not one after another
+  assert sorted(calls[i].split()[2] for i in starts) == [f"{tmp_path}/wd_seed0", f"{tmp_path}/wd_seed2"]
+  assert all(calls[i].endswith("mem=0.45") for i in starts), calls  # 0.9 of the GPU split between them
+  evals = [c for c in calls if c.startswith("-m ddvla_jax.eval") and "--compile_only" not in c]
+  assert sorted(e.split("--out=")[1].split()[0].rsplit("/", 2)[1] for e in evals) == ["seed0", "seed2"], evals
+  assert len([c for c in calls if "--compile_only" in c]) == 1, calls  # the two evals are one program
+  with tarfile.open(tmp_path / "out" / "results.tgz") as t:
+    names = set(t.getnames())
+  assert {"./mjx_train_eval_seed0.log", "./mjx_train_eval_seed2.log", "./seed0/command.txt",
+          "./seed2/train_metrics.jsonl"} <= names, sorted(names)
+
+
 def test_mjx_train_eval_evaluates_each_choice_of_params_into_its_own_folder(tmp_path):
   """WEIGHTS="ema params" (gpu_suite's default, with EMA 0.999): the EMA and the trained params of one
   run, one eval each (a paired comparison), into eval_<suite>_<w>; WEIGHTS="" one eval of the default
@@ -506,20 +556,7 @@ def test_gpu_suite_compiles_the_eval_while_the_model_trains(tmp_path):
   after it; with PREWARM_EVAL=0, or when train writes no meta/, no such process runs."""
   import shutil
   import subprocess
-  (tmp_path / "benchmarks").mkdir()
-  shutil.copy(os.path.join(ROOT, "benchmarks", "mjx_train_eval.sh"), tmp_path / "benchmarks")
-  shim, log = tmp_path / "bin", tmp_path / "calls.txt"
-  shim.mkdir()
-  # A train that writes meta/ at its start, trains for 2 s and logs when it ends.
-  (shim / "python3").write_text(f"""#!/bin/bash
-case "$*" in
-  *ddvla_jax.train*) wd=$(printf '%s\\n' "$@" | sed -n 's/^--workdir=//p'); mkdir -p "$wd/meta"
-    touch "$wd/meta/policy.json"; echo '{{"step": 1, "loss": 1.0}}' > "$wd/metrics.jsonl"; sleep 2
-    echo "train ended" >> {log} ;;
-  *) echo "$*" >> {log} ;;
-esac
-""")
-  (shim / "python3").chmod(0o755)
+  shim, log = _slow_train_shim(tmp_path)
 
   def run(**extra):
     log.unlink(missing_ok=True)
@@ -536,7 +573,8 @@ esac
   evals = [i for i, c in enumerate(calls) if c.startswith("-m ddvla_jax.eval") and "--compile_only" not in c]
   assert len(prewarm) == 1 and len(evals) == 2, calls
   # during training (before it ended), with the eval's workdir, suite and flags; the evals after it
-  assert prewarm[0] < calls.index("train ended") < evals[0], calls
+  ended = next(i for i, c in enumerate(calls) if c.startswith("train ended"))
+  assert prewarm[0] < ended < evals[0], calls
   c = calls[prewarm[0]]
   assert f"--workdir={tmp_path}/wd " in c and "--suite=spatial" in c and c.endswith("--tasks=0"), c
   assert not any("--compile_only" in c for c in run(PREWARM_EVAL="0"))

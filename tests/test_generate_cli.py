@@ -132,3 +132,34 @@ def test_stacked_init_tables_are_the_tables_of_their_seeds():
   np.testing.assert_array_equal(both._init_body_pos[:, 50:], other._init_body_pos)
   with pytest.raises(ValueError, match="init_ids"):
     both.reset(None, np.array([0]), np.array([100]))
+
+
+def test_two_runs_that_share_a_demo_cache_make_it_once(tmp_path):
+  """Two training runs started together on one machine (gpu_suite.sh's PARALLEL seeds) share the
+  demo cache: the second waits for the first's demos and reads them, instead of making its own and
+  deleting the first's files as leftovers of a cut write."""
+  import threading
+  import time
+  from ddvla_jax.envs import generate
+  calls, out = [], {}
+
+  def make():
+    calls.append(threading.current_thread().name)
+    time.sleep(0.5)  # long enough that the other run checks the cache while this one makes it
+    rng = np.random.default_rng(len(calls))
+    return [{"image": rng.integers(0, 255, (2, 4, 4, 3), np.uint8), "action": rng.normal(size=(2, 7)),
+             "language_instruction": f"task {i}"} for i in range(3)]
+
+  def run(name):
+    out[name] = generate.cached_episodes(str(tmp_path / "demos_npz"), make)
+
+  threads = [threading.Thread(target=run, args=(n,), name=n) for n in ("seed0", "seed2")]
+  for t in threads:
+    t.start()
+  for t in threads:
+    t.join(timeout=60)
+  assert len(calls) == 1, calls
+  assert len(out["seed0"]) == len(out["seed2"]) == 3
+  for a, b in zip(out["seed0"], out["seed2"]):
+    np.testing.assert_array_equal(a["image"], b["image"])
+    assert a["language_instruction"] == b["language_instruction"]

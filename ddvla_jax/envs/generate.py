@@ -13,6 +13,8 @@ import os
 
 import numpy as np
 
+from ddvla_jax import fileio
+
 EPISODE_KEYS = ("image", "wrist_image", "state", "action", "language_instruction")
 
 
@@ -146,8 +148,14 @@ def cached_episodes(cache_dir: str, make) -> list:
   Why keep in-memory demos at all: MJX on a GPU is not bitwise reproducible (its float
   reductions are unordered), so demos made again from the same seeds drift, and a resumed run
   would train on other data than its first start (train.py refuses that resume). The cache is
-  trusted only with its COMPLETE marker, written last; a cut write is made again.
+  trusted only with its COMPLETE marker, written last; a cut write is made again. Runs that
+  share the cache take turns (a lock file beside it): the first makes it, the others read it.
   """
+  with fileio.exclusive(cache_dir.rstrip("/") + ".lock"):
+    return _cached_episodes(cache_dir, make)
+
+
+def _cached_episodes(cache_dir: str, make) -> list:
   done = os.path.join(cache_dir, "COMPLETE")
   if os.path.exists(done):
     names = sorted(f for f in os.listdir(cache_dir) if f.endswith(".npz"))
