@@ -163,3 +163,22 @@ def test_two_runs_that_share_a_demo_cache_make_it_once(tmp_path):
   for a, b in zip(out["seed0"], out["seed2"]):
     np.testing.assert_array_equal(a["image"], b["image"])
     assert a["language_instruction"] == b["language_instruction"]
+
+
+def test_expert_progress_ticks_once_each_segment_has_run(monkeypatch):
+  """The demo bar moves when a recorded segment has finished, not when it was queued: jax runs
+  the segments asynchronously, so ticks at dispatch left the laptop bar at 0.1 of the first task for
+  its whole run (with a 1:50:22 estimate for a 7-minute job) and then jumped to the end."""
+  import jax
+  import jax.numpy as jnp
+  from types import SimpleNamespace
+  from ddvla_jax.envs import expert as expert_lib
+  events = []
+  init_fn = lambda task_ids, init_ids: (jnp.zeros(2),)
+  seg_fn = lambda carry, tables, seg: (carry, {"x": jnp.zeros((seg, 2))})
+  monkeypatch.setattr(expert_lib, "_rollout_fns", lambda env, expert, max_steps: (init_fn, seg_fn, None))
+  ready = jax.block_until_ready
+  monkeypatch.setattr(expert_lib.jax, "block_until_ready", lambda x: (events.append("ready"), ready(x))[1])
+  expert_lib.run_expert(None, [0, 0], [0, 1], max_steps=50, record=True, expert=SimpleNamespace(tables=None),
+                        progress=events.append)
+  assert events == ["ready", 25, "ready", 50]

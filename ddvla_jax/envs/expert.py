@@ -106,7 +106,7 @@ def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=Non
   action was taken from), joint_state [T, B, 7] (arm joints), actions [T, B, 7]
   and done [T, B] (done *before* the step, i.e. padding to drop), recorded in
   segments of a few control steps (one compiled `lax.scan` reused), calling
-  `progress(steps_done)` after each so that long CPU runs show movement.
+  `progress(steps_done)` once each has run, so that long CPU runs show movement.
   Without record the batch runs in one while loop that stops once all are done.
   """
   expert = expert or Expert(env)
@@ -127,6 +127,9 @@ def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=Non
     carry, out = seg_fn(carry, expert.tables, seg)
     parts.append(out)
     if progress is not None:
+      # jax queues the segments and returns at once: wait for this one, or the bar would stand
+      # still at the first tick for the whole rollout (one sync per segment of ~25 steps).
+      jax.block_until_ready(carry)
       progress((i + 1) * seg)
   traj = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
   return carry[0], traj
