@@ -321,6 +321,11 @@ class Checkpointer:
     self.manager.wait_until_finished()
 
   def close(self) -> None:
+    # orbax's close() does not wait for the start-up clean-up of temporary paths (a thread of its
+    # own): a run refused right after opening its workdir would exit under it and print a traceback.
+    await_cleanup = getattr(self.manager, "_maybe_await_cleanup_tmp_directory", None)
+    if await_cleanup is not None:
+      await_cleanup()
     self.manager.wait_until_finished()
     self.manager.close()
 

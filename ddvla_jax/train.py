@@ -480,8 +480,14 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   params, opt_state, param_sh, opt_sh = state.params, state.opt_state, state_sh.params, state_sh.opt_state
 
   ckpt = checkpoints.Checkpointer(workdir, max_to_keep=cfg.train.keep, async_save=cfg.train.async_checkpoints)
-  start = _restore(ckpt, step, fallback, checkpoints.abstract_like(params, param_sh),
-                   checkpoints.abstract_like(opt_state, opt_sh))
+  try:
+    start = _restore(ckpt, step, fallback, checkpoints.abstract_like(params, param_sh),
+                     checkpoints.abstract_like(opt_state, opt_sh))
+  except BaseException:
+    # The manager's clean-up of temporary paths runs in a thread: closed here, it cannot race the
+    # interpreter's shutdown (a traceback under the one-line error of a refused --step).
+    ckpt.close()
+    raise
   if start is not None:
     s, params, opt_state, extra = start
     iterator.set_state(extra["data"])  # hosts move in lockstep: one position serves all

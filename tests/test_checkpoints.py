@@ -26,3 +26,14 @@ def test_params_digest_is_the_content_of_the_tree():
   reshaped = _tree()
   reshaped["llm"]["w"] = reshaped["llm"]["w"].reshape(3, 2)
   assert checkpoints.params_digest(reshaped) != a
+
+
+def test_close_waits_for_the_start_up_clean_up_of_temporary_paths(tmp_path):
+  """A writable manager starts a thread that removes temporary paths of cut saves; orbax's own
+  close() does not wait for it, so a run that is refused at once (train --step=99) exited while it
+  ran and printed a "cannot schedule new futures after shutdown" traceback under its error line."""
+  (tmp_path / "checkpoints" / "5.orbax-checkpoint-tmp-0").mkdir(parents=True)  # a cut save's leftover
+  ck = checkpoints.Checkpointer(str(tmp_path))
+  ck.close()
+  assert getattr(ck.manager, "_cleanup_tmp_directory_future", None) is None
+  assert not (tmp_path / "checkpoints" / "5.orbax-checkpoint-tmp-0").exists()

@@ -347,6 +347,25 @@ def test_user_errors_are_one_line_without_a_traceback(base, tmp_path, dataset, c
     _one_line_error(_finish(proc), *cases[k][1])
 
 
+def test_a_refused_resume_closes_its_checkpointer(base, tmp_path, monkeypatch):
+  """`--step=99` is refused after the checkpoint manager has started its background clean-up of
+  temporary paths; that manager must be closed on the way out, or the clean-up thread races the
+  interpreter's shutdown and prints a "cannot schedule new futures after shutdown" traceback
+  under the one-line error (seen in a loaded CI run of test_user_errors_are_one_line...)."""
+  from _fixtures import load_module
+  from ddvla_jax import checkpoints, train
+  closed = []
+  real = checkpoints.Checkpointer.close
+  monkeypatch.setattr(checkpoints.Checkpointer, "close", lambda self: (closed.append(self.directory), real(self)))
+  cfg = load_module("configs/libero.py").get_config("tiny")
+  cfg.data.rlds_dir = base_dataset(base)
+  cfg.train.steps, cfg.train.save_every, cfg.train.log_every = 16, 4, 2  # RUN
+  wd = _copy(base, tmp_path)
+  with pytest.raises(train.TrainingError, match=r"--step=99 is not among the complete checkpoints \[8, 12, 16\]"):
+    train.train(cfg, str(wd), step=99)
+  assert closed == [str(wd / checkpoints.CKPT_DIR)], closed
+
+
 def test_eval_libero_step_must_be_a_complete_checkpoint(base):
   """Checked in the main process: a missing step used to surface inside each spawned worker."""
   from ddvla_jax import checkpoints
