@@ -30,7 +30,9 @@ RESULTS = os.path.join(REPO, "benchmarks", "results")
 # an eval folder other than eval_spatial, e.g. the EMA params' eval_spatial_ema)
 RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("mini 5k (laptop recipe)", ("mjx_spatial_mini_5k_cpu", "mjx_spatial_mini_5k_seed1_cpu", "mjx_spatial_mini_5k_seed2_cpu")),
-    ("mini 10k steps", ("mjx_spatial_mini_10k_cpu", "mjx_spatial_mini_10k_seed1_cpu")),
+    ("mini 10k steps", ("mjx_spatial_mini_10k_cpu", "mjx_spatial_mini_10k_seed1_cpu",
+                        "mjx_spatial_mini_10k_seed2_ema_cpu:eval_spatial_params")),
+    ("mini 10k + EMA 0.999 (its EMA)", ("mjx_spatial_mini_10k_seed2_ema_cpu:eval_spatial_ema",)),
     ("mini 5k + augmentation", ("mjx_spatial_mini_5k_aug_cpu",)),
     ("mini 5k + EMA 0.999 (its EMA)", ("mjx_spatial_mini_5k_seed0_ema_cpu:eval_spatial_ema",
                                        "mjx_spatial_mini_5k_seed1_ema_cpu:eval_spatial_ema",

@@ -120,11 +120,13 @@ def test_the_results_figure_is_built_from_the_committed_results_files(tmp_path):
   assert abs(laptop["mean"] - (275 + 239 + 244) / 1500) < 1e-9  # 50.5% in README.md and docs/laptop.md
   assert all(len(r["per_task"]) == 10 for r in rows)
   # DIR:EVAL reads that eval folder, not eval_spatial: the EMA and the trained params of the same three runs
-  ema = next(r for r in rows if r["label"].endswith("(its EMA)"))
+  ema = next(r for r in rows if r["label"] == "mini 5k + EMA 0.999 (its EMA)")
   assert ema["rates"] == [232 / 500, 160 / 500, 303 / 500]  # 46.3% ± 11.7 in README.md and docs/laptop.md
-  trained = next(r for r in rows if r["label"].endswith("(trained params)"))
+  trained = next(r for r in rows if r["label"] == "mini 5k + EMA 0.999 (trained params)")
   assert trained["rates"] == [266 / 500, 175 / 500, 244 / 500]  # 45.7% ± 7.8
   assert abs(trained["summary"]["std"] - 0.0775342218) < 1e-9
+  ten = next(r for r in rows if r["label"] == "mini 10k steps")
+  assert ten["rates"] == [308 / 500, 254 / 500, 313 / 500]  # 58.3% ± 5.3 in README.md and docs/laptop.md
   # The per-task table: a row per recipe, its cells the per-task means of its runs, and the experts' 100.
   md = mod.per_task_table(rows).splitlines()
   assert len(md) == 2 + len(rows) + 1 and md[-1].startswith("| scripted experts |")
