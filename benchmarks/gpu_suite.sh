@@ -100,6 +100,9 @@ case "$PART" in
     # (mjx_train_eval.sh's SEED sets config.seed and the workdir suffix.)
     seeds=(${SEEDS:-default}); n=${#seeds[@]}
     parallel=0; [ "${PARALLEL:-0}" = 1 ] && [ "$n" -gt 1 ] && parallel=1
+    # The runs that share the GPU and the host at once (1 back to back): their memory and worker shares.
+    at_once=1; [ $parallel = 1 ] && at_once=$n
+    workers=$(( 8 / at_once > 1 ? 8 / at_once : 2 ))
     mem=(); [ $parallel = 1 ] && mem=(XLA_PYTHON_CLIENT_MEM_FRACTION=$(awk -v n="$n" 'BEGIN { printf "%.2f", 0.9 / n }'))
     pids=(); first=1
     for s in "${seeds[@]}"; do
@@ -115,7 +118,7 @@ case "$PART" in
       # 500 demos: 64.0% at step 2000, 50.6% at step 6000 of a longer schedule).
       cmd=(env "${mem[@]}" OUT="$sub" SEED="$seed" SUITE="${SUITE:-spatial}" STEPS="${STEPS:-2000}" EPISODES="${EPISODES:-50}" \
         WEIGHTS="${WEIGHTS-ema params}" PREWARM_EVAL="$prewarm" PREWARM_TIMEOUT="${PREWARM_TIMEOUT:-300}" \
-        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=$(( 8 / n > 1 ? 8 / n : 2 )) --config.optim.warmup_steps=200 --config.train.save_every=500 --config.train.keep=${KEEP:-3} --config.optim.ema_decay=${EMA:-0.999} ${TRAIN_ARGS:-}" \
+        TRAIN_ARGS="--config.model.dtype=bfloat16 --config.data.in_memory=True --config.data.num_workers=$workers --config.optim.warmup_steps=200 --config.train.save_every=500 --config.train.keep=${KEEP:-3} --config.optim.ema_decay=${EMA:-0.999} ${TRAIN_ARGS:-}" \
         bash benchmarks/mjx_train_eval.sh)
       if [ $parallel = 1 ]; then
         echo "=== $name $(date +%T) (side by side)"
