@@ -5,7 +5,8 @@
 #   bash benchmarks/gpu_suite.sh env         # env_throughput: rendered + physics-only, B in {64,512,1024,4096}
 #   bash benchmarks/gpu_suite.sh train_eval  # small trained on MJX spatial demos + full-suite eval (mjx_train_eval.sh)
 #        (SEEDS="1 2": one run per training seed, back to back, each in its own workdir and $OUT/seedN/;
-#         PARALLEL=1: side by side on the one GPU, the demos made once)
+#         PARALLEL=1: side by side on the one GPU, the demos made once; measured 2026-12-23 on an
+#         H100: no more samples/s in all than one run alone, so back to back is the default)
 #        (EVAL=0 / TRAIN=0: train only / evaluate only, two calls on one held machine: docs/gpu_recipe.md)
 #   bash benchmarks/gpu_suite.sh latency     # decode, decode_batch, decode_extra and policy in one go (~16 min: over one call's limit)
 #   bash benchmarks/gpu_suite.sh decode      # 7B decode-only latency per chunk (Policy._infer, no towers), B=1 (<4 min)
@@ -95,7 +96,8 @@ case "$PART" in
     # with TRAIN_TIMEOUT / EVAL_TIMEOUT; back to back in this call, or with PARALLEL=1 side by side on
     # the one GPU: the call then pays its fixed costs once (the demos, made by the first run while the
     # others wait on the cache's lock; the start-ups and compiles, at the same time; the eval compiled
-    # ahead once), and `small` at batch 64 leaves the GPU idle between its short steps. Each run gets
+    # ahead once). Two `small` runs side by side trained at 546 samples/s each on an H100, against
+    # 1109-1242 for one alone (docs/gpu_recipe.md): the card time-slices them. Each run gets
     # 0.9 / n of the GPU memory (XLA_PYTHON_CLIENT_MEM_FRACTION) instead of XLA's 75%.
     # (mjx_train_eval.sh's SEED sets config.seed and the workdir suffix.)
     seeds=(${SEEDS:-default}); n=${#seeds[@]}
