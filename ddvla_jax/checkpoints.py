@@ -320,6 +320,12 @@ class Checkpointer:
   def wait(self) -> None:
     self.manager.wait_until_finished()
 
+  def __enter__(self) -> "Checkpointer":
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
+
   def close(self) -> None:
     # orbax's close() does not wait for the start-up clean-up of temporary paths (a thread of its
     # own): a run refused right after opening its workdir would exit under it and print a traceback.

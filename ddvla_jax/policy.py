@@ -384,17 +384,16 @@ class Policy:
     from ddvla_jax import checkpoints
     spec = PolicySpec.load(workdir)
     text_tok = checkpoints.load_text_tokenizer(workdir)
-    ckpt = checkpoints.Checkpointer(workdir, read_only=True)
-    steps = ckpt.all_steps()
-    if not steps:
-      raise checkpoints.CheckpointError(f"no complete checkpoint in {ckpt.directory}")
     if weights not in WEIGHTS:
       raise ValueError(f"weights={weights!r} is not one of {WEIGHTS}")
-    step = max(steps) if step is None else int(step)
-    if weights == "auto":
-      weights = "ema" if step in steps and ckpt.has_ema(step) else "params"
-    params, _, _ = ckpt.restore(step, _abstract_params(spec), item="ema_params" if weights == "ema" else "params")
-    ckpt.close()
+    with checkpoints.Checkpointer(workdir, read_only=True) as ckpt:  # closed on errors too
+      steps = ckpt.all_steps()
+      if not steps:
+        raise checkpoints.CheckpointError(f"no complete checkpoint in {ckpt.directory}")
+      step = max(steps) if step is None else int(step)
+      if weights == "auto":
+        weights = "ema" if step in steps and ckpt.has_ema(step) else "params"
+      params, _, _ = ckpt.restore(step, _abstract_params(spec), item="ema_params" if weights == "ema" else "params")
     return cls.from_spec(spec, params, text_tok, step=step, weights=weights, **overrides)
 
   @classmethod

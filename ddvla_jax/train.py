@@ -125,7 +125,8 @@ def resolve_data(cfg):
       return gen()  # each host makes its own (check_hosts_agree refuses copies that differ); no cache
     return generate.cached_episodes(out + "_npz", gen)
   done = os.path.join(out, "COMPLETE")
-  if jax.process_index() == 0:
+  # A complete cache is never written again: no lock to read it (it may be on a read-only volume).
+  if jax.process_index() == 0 and not os.path.exists(done):
     with fileio.exclusive(out + ".lock"):  # another run making the same demos: wait, then read them
       if not os.path.exists(done):
         from ddvla_jax.data import rlds
@@ -483,24 +484,24 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   try:
     start = _restore(ckpt, step, fallback, checkpoints.abstract_like(params, param_sh),
                      checkpoints.abstract_like(opt_state, opt_sh))
+    if start is not None:
+      s, params, opt_state, extra = start
+      iterator.set_state(extra["data"])  # hosts move in lockstep: one position serves all
+      state = state.replace(step=jnp.asarray(extra["step"], jnp.int32), params=params, opt_state=opt_state)
+      if state.ema_params is not None:
+        if ckpt.has_ema(s):
+          ema, _, _ = ckpt.restore(s, checkpoints.abstract_like(params, param_sh), item="ema_params")
+        else:  # EMA switched on at resume: it starts from the restored params
+          print(f"note: checkpoint step {s} has no EMA params; the EMA starts from its params", file=sys.stderr,
+                flush=True)
+          ema = ts.start_ema(params, param_sh)
+        state = state.replace(ema_params=ema)
+      logging.info("resumed from step %d", s)
   except BaseException:
     # The manager's clean-up of temporary paths runs in a thread: closed here, it cannot race the
     # interpreter's shutdown (a traceback under the one-line error of a refused --step).
     ckpt.close()
     raise
-  if start is not None:
-    s, params, opt_state, extra = start
-    iterator.set_state(extra["data"])  # hosts move in lockstep: one position serves all
-    state = state.replace(step=jnp.asarray(extra["step"], jnp.int32), params=params, opt_state=opt_state)
-    if state.ema_params is not None:
-      if ckpt.has_ema(s):
-        ema, _, _ = ckpt.restore(s, checkpoints.abstract_like(params, param_sh), item="ema_params")
-      else:  # EMA switched on at resume: it starts from the restored params
-        print(f"note: checkpoint step {s} has no EMA params; the EMA starts from its params", file=sys.stderr,
-              flush=True)
-        ema = ts.start_ema(params, param_sh)
-      state = state.replace(ema_params=ema)
-    logging.info("resumed from step %d", s)
   step0 = int(state.step)
   clock.append(("train state" + (" + restore" if start is not None else ""), time.perf_counter()))
   if jax.process_index() == 0:

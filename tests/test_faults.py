@@ -366,6 +366,45 @@ def test_a_refused_resume_closes_its_checkpointer(base, tmp_path, monkeypatch):
   assert closed == [str(wd / checkpoints.CKPT_DIR)], closed
 
 
+def test_a_resume_whose_ema_restore_fails_closes_its_checkpointer(base, tmp_path, monkeypatch):
+  """The EMA params are restored after the trained ones; an error there (a cut or unreadable
+  ema_params item) must close the checkpoint manager as the other start-up errors do."""
+  from _fixtures import load_module
+  from ddvla_jax import checkpoints, train
+  closed = []
+  real_close, real_restore = checkpoints.Checkpointer.close, checkpoints.Checkpointer.restore
+
+  def restore(self, step, *args, item="params", **kwargs):
+    if item == "ema_params":
+      raise checkpoints.CheckpointError(f"ema_params of step {step} unreadable (test)")
+    return real_restore(self, step, *args, item=item, **kwargs)
+
+  monkeypatch.setattr(checkpoints.Checkpointer, "close", lambda self: (closed.append(self.directory), real_close(self)))
+  monkeypatch.setattr(checkpoints.Checkpointer, "restore", restore)
+  monkeypatch.setattr(checkpoints.Checkpointer, "has_ema", lambda self, step: True)
+  cfg = load_module("configs/libero.py").get_config("tiny")
+  cfg.data.rlds_dir = base_dataset(base)
+  cfg.train.steps, cfg.train.save_every, cfg.train.log_every = 16, 4, 2  # RUN
+  cfg.optim.ema_decay = 0.99
+  wd = _copy(base, tmp_path)
+  with pytest.raises(checkpoints.CheckpointError, match="ema_params of step 16 unreadable"):
+    train.train(cfg, str(wd))
+  assert closed == [str(wd / checkpoints.CKPT_DIR)], closed
+
+
+def test_a_policy_whose_restore_fails_closes_its_checkpointer(base, monkeypatch):
+  """`Policy.from_checkpoint` with a step the workdir lacks fails in the restore; the checkpoint
+  manager opened before it is closed on the way out all the same (the refused resume above)."""
+  from ddvla_jax import checkpoints
+  from ddvla_jax.policy import Policy
+  closed = []
+  real = checkpoints.Checkpointer.close
+  monkeypatch.setattr(checkpoints.Checkpointer, "close", lambda self: (closed.append(self.directory), real(self)))
+  with pytest.raises(Exception, match="99"):
+    Policy.from_checkpoint(str(base["wd"]), step=99, weights="params")
+  assert closed == [str(base["wd"] / checkpoints.CKPT_DIR)], closed
+
+
 def test_eval_libero_step_must_be_a_complete_checkpoint(base):
   """Checked in the main process: a missing step used to surface inside each spawned worker."""
   from ddvla_jax import checkpoints

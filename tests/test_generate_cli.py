@@ -1,4 +1,5 @@
 """Demo-generation front matter that needs no MJX compile: suite specs, quiet import."""
+import os
 import subprocess
 import sys
 
@@ -163,6 +164,56 @@ def test_two_runs_that_share_a_demo_cache_make_it_once(tmp_path):
   for a, b in zip(out["seed0"], out["seed2"]):
     np.testing.assert_array_equal(a["image"], b["image"])
     assert a["language_instruction"] == b["language_instruction"]
+
+
+@pytest.fixture
+def read_only_fs(monkeypatch):
+  """Call it to make every open() for writing fail with EROFS, as on a read-only volume (root
+  writes through chmod, so permissions cannot stand in for one)."""
+  import builtins
+  import errno
+  real_open = builtins.open
+
+  def read_only_open(path, mode="r", *a, **k):
+    if any(c in mode for c in "wax+"):
+      raise OSError(errno.EROFS, "Read-only file system", str(path))
+    return real_open(path, mode, *a, **k)
+
+  return lambda: monkeypatch.setattr(builtins, "open", read_only_open)
+
+
+def test_a_complete_demo_cache_on_a_read_only_filesystem_is_read_without_its_lock(tmp_path, monkeypatch, read_only_fs):
+  """A demo cache made once and then shared read-only (a mounted dataset volume) cannot hold the
+  lock file beside it; its COMPLETE marker means nothing will write it, so it is read unlocked
+  rather than failing every run with EROFS. An incomplete one still needs writing: that fails
+  with one line naming the cache."""
+  from ddvla_jax.envs import generate
+  cache = str(tmp_path / "demos_npz")
+  made = [{"image": np.zeros((2, 4, 4, 3), np.uint8), "action": np.zeros((2, 7)), "language_instruction": "t"}]
+  generate.cached_episodes(cache, lambda: made)
+  read_only_fs()
+  monkeypatch.setattr(os, "makedirs", lambda *a, **k: None)
+  got = generate.cached_episodes(cache, lambda: pytest.fail("a complete cache was made again"))
+  assert len(got) == 1 and got[0]["language_instruction"] == "t"
+  with pytest.raises(OSError, match=r"demos_incomplete_npz"):
+    generate.cached_episodes(str(tmp_path / "demos_incomplete_npz"), lambda: made)
+
+
+def test_a_complete_rlds_demo_cache_on_a_read_only_filesystem_is_used_without_its_lock(tmp_path, read_only_fs):
+  """The TFDS form of the demo cache, made once and then mounted read-only: train uses it
+  without trying to create the lock file beside it."""
+  sys.path.insert(0, str(REPO))
+  from configs import mjx
+  from ddvla_jax import train as train_lib
+  cfg = mjx.get_config("tiny")
+  cfg.data.suite, cfg.data.in_memory, cfg.data.cache_dir = "goal", False, str(tmp_path / "demos")
+  out = train_lib._mjx_demo_dir(cfg, train_lib._demo_seed(cfg))
+  os.makedirs(out)
+  with open(os.path.join(out, "COMPLETE"), "w") as f:
+    f.write("ok\n")
+  read_only_fs()
+  path = train_lib.resolve_data(cfg)
+  assert path.startswith(out) and path.endswith("1.0.0")
 
 
 def test_expert_progress_ticks_once_each_segment_has_run(monkeypatch):

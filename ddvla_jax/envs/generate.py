@@ -150,22 +150,30 @@ def cached_episodes(cache_dir: str, make) -> list:
   would train on other data than its first start (train.py refuses that resume). The cache is
   trusted only with its COMPLETE marker, written last; a cut write is made again. Runs that
   share the cache take turns (a lock file beside it): the first makes it, the others read it.
+  A complete cache is never written again, so it is read without the lock (it may sit on a
+  read-only volume, where no lock file can be made).
   """
+  if os.path.exists(os.path.join(cache_dir, "COMPLETE")):
+    return _read_cache(cache_dir)
   with fileio.exclusive(cache_dir.rstrip("/") + ".lock"):
     return _cached_episodes(cache_dir, make)
 
 
+def _read_cache(cache_dir: str) -> list:
+  names = sorted(f for f in os.listdir(cache_dir) if f.endswith(".npz"))
+  out = []
+  for name in names:
+    with np.load(os.path.join(cache_dir, name), allow_pickle=False) as z:
+      ep = {k: z[k] for k in z.files}
+    ep["language_instruction"] = str(ep["language_instruction"])
+    out.append(ep)
+  return out
+
+
 def _cached_episodes(cache_dir: str, make) -> list:
   done = os.path.join(cache_dir, "COMPLETE")
-  if os.path.exists(done):
-    names = sorted(f for f in os.listdir(cache_dir) if f.endswith(".npz"))
-    out = []
-    for name in names:
-      with np.load(os.path.join(cache_dir, name), allow_pickle=False) as z:
-        ep = {k: z[k] for k in z.files}
-      ep["language_instruction"] = str(ep["language_instruction"])
-      out.append(ep)
-    return out
+  if os.path.exists(done):  # another run made it while this one waited for the lock
+    return _read_cache(cache_dir)
   episodes = make()
   os.makedirs(cache_dir, exist_ok=True)
   for name in os.listdir(cache_dir):  # leftovers of a cut write

@@ -313,9 +313,8 @@ def _policy_and_tag():
     raise EvalError("--workdir=DIR is required (or --policy_server=HOST:PORT, or --random_policy)")
   if not os.path.isdir(workdir):
     raise EvalError(f"--workdir={workdir!r} is not a directory")
-  ckpt = checkpoints.Checkpointer(workdir, read_only=True)
-  steps = ckpt.all_steps()
-  ckpt.close()
+  with checkpoints.Checkpointer(workdir, read_only=True) as ckpt:
+    steps = ckpt.all_steps()
   if not steps:
     raise checkpoints.CheckpointError(f"no complete checkpoint in {ckpt.directory}")
   step = eval_flags.STEP.value

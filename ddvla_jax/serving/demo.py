@@ -45,7 +45,6 @@ def write_random_workdir(workdir: str, preset: str = "tiny", step: int = 1,
                     image=ImageSpec(size=cfg.image_size))
   checkpoints.write_meta(workdir, {"policy.json": spec.to_dict(), "model_config.json": cfg.to_dict(),
                                    "action_tokenizer.json": tok.to_dict(), "norm_stats.json": stats})
-  ckpt = checkpoints.Checkpointer(workdir, async_save=False)
-  ckpt.save(step, params, {"unused": np.zeros(1, np.float32)}, {"step": step})
-  ckpt.close()
+  with checkpoints.Checkpointer(workdir, async_save=False) as ckpt:
+    ckpt.save(step, params, {"unused": np.zeros(1, np.float32)}, {"step": step})
   return cfg
