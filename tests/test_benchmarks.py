@@ -151,6 +151,7 @@ def test_latency_scripts_have_no_model_code():
       assert banned not in text, (name, banned)
 
 
+@pytest.mark.slow  # ~47 s: an fsdp=2 compile of the tiny train step (and its XLA-vs-formula FLOPs check); the formula itself is in test_perf.py
 def test_train_throughput_tiny_report(tmp_path):
   out, md = tmp_path / "t.json", tmp_path / "t.md"
   train_throughput.main(["--tiny", "--configs", "small", "--fsdp", "2", "--peak-flops", "1e11", "--steps", "2",
@@ -175,6 +176,7 @@ def test_train_throughput_tiny_report(tmp_path):
   assert "MFU" in md.read_text()
 
 
+@pytest.mark.slow  # ~50 s: two subprocesses, each building the tiny train state
 def test_init_time_times_both_builds_of_the_train_state(tmp_path):
   """benchmarks/init_time.py: one row per mode, each from its own process, written as it goes."""
   out = tmp_path / "init.json"
@@ -649,6 +651,7 @@ def test_scripts_use_the_installed_library_not_sys_path():
     assert "DEVICE_SPECS" not in text and "json.dump(" not in text, name  # hardware.py / bench.write_report
 
 
+@pytest.mark.slow  # ~55 s: a server subprocess and its compiles; tests/test_serve.py covers the server in the default suite
 def test_serve_load_tiny_report(tmp_path, monkeypatch):
   """One level (1 client x 3 requests) against a real server subprocess on random `tiny`
   params: a complete report, no errors, every request in a batch; the server and this
