@@ -93,6 +93,9 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   # The towers' patch embedding: "patch" (one strided conv, what pretrained towers have) or "conv"
   # (a 3x3 stride-2 conv stack, ddvla_jax/models/vit.py ConvStem; random init only).
   c.model.vision_stem = "patch"
+  # Every tower's patch side (0: the preset's). A finer grid is more image tokens: at 64 px, patch 8
+  # is 4x the tokens of patch 16 (docs/laptop.md). Random init only; it must tile the image.
+  c.model.patch_size = 0
 
   c.objective = ml_collections.ConfigDict()
   c.objective.objective = objective

@@ -246,8 +246,18 @@ def build_model_config(cfg, text_tokenizer, instructions, codec=None) -> vla_lib
     raise TrainingError(f"model.vision_stem={stem!r} is not one of {vit_lib.STEMS}")
   if stem != "patch" and m.init_from:
     raise TrainingError(f"model.vision_stem={stem!r} has no pretrained weights; drop model.init_from or use 'patch'")
+  patch = int(m.get("patch_size", 0))
+  if patch < 0:
+    raise TrainingError(f"model.patch_size={patch}: use a positive size, or 0 for the preset's")
+  if patch and m.init_from and any(v.patch_size != patch for v in base.vision):
+    raise TrainingError(f"model.patch_size={patch} changes the towers of a pretrained init; "
+                        f"drop model.init_from={m.init_from!r} or the patch size")
+  if patch and any(v.image_size % patch for v in base.vision):
+    sizes = "/".join(sorted({str(v.image_size) for v in base.vision}))
+    raise TrainingError(f"model.patch_size={patch} does not tile the towers' {sizes} px images")
   try:
-    vision = tuple(v.replace(dtype=m.dtype, remat=m.remat, stem=stem) for v in base.vision)
+    vision = tuple(v.replace(dtype=m.dtype, remat=m.remat, stem=stem, patch_size=patch or v.patch_size)
+                   for v in base.vision)
   except ValueError as e:  # e.g. a conv stem on a patch size that is not a power of 2
     raise TrainingError(f"model.vision_stem={stem!r}: {e}") from None
   return base.replace(llm=llm, vision=vision, num_views=m.num_views, horizon=m.horizon,

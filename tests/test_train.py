@@ -324,6 +324,37 @@ def test_vision_stem_sets_every_tower_and_refuses_what_cannot_be_built():
     train_lib.build_model_config(seven, tok, instructions)
 
 
+def test_patch_size_resizes_every_tower_and_refuses_what_cannot_be_built():
+  """`model.patch_size` (0: the preset's) sets every tower's patch, so that a finer image grid is a
+  flag (the laptop recipe's localization lever, docs/laptop.md); a size that does not tile the image,
+  a negative one, and any change with a pretrained init are refused with the field named."""
+  sys.path.insert(0, str(REPO))
+  from configs import mjx
+  from ddvla_jax import text
+  from ddvla_jax import train as train_lib
+  from ddvla_jax.train import TrainingError
+  instructions = ["pick up the bowl"]
+  cfg = mjx.get_config("mini")
+  tok = text.BuiltinTextTokenizer.build_for_prompts(instructions, template=cfg.model.prompt_template)
+  assert cfg.model.patch_size == 0
+  assert [v.patch_size for v in train_lib.build_model_config(cfg, tok, instructions).vision] == [16]
+  cfg.model.patch_size = 8
+  (tower,) = train_lib.build_model_config(cfg, tok, instructions).vision
+  assert (tower.patch_size, tower.image_size) == (8, 64)
+  small = mjx.get_config("small")
+  small.model.patch_size = 8
+  assert [v.patch_size for v in train_lib.build_model_config(small, tok, instructions).vision] == [8, 8]
+  cfg.model.patch_size = 12  # 64 / 12 is not whole
+  with pytest.raises(TrainingError, match="model.patch_size=12 does not tile the towers' 64 px images"):
+    train_lib.build_model_config(cfg, tok, instructions)
+  cfg.model.patch_size = -8
+  with pytest.raises(TrainingError, match="model.patch_size=-8"):
+    train_lib.build_model_config(cfg, tok, instructions)
+  cfg.model.patch_size, cfg.model.init_from = 8, "/some/openvla"
+  with pytest.raises(TrainingError, match="model.patch_size=8 changes the towers of a pretrained init"):
+    train_lib.build_model_config(cfg, tok, instructions)
+
+
 def test_mjx_and_libero_configs_share_one_base_and_differ_only_in_their_data():
   """configs/mjx.py (MJX suite demos) and configs/libero.py (LIBERO RLDS) on configs/base.py:
   every preset and objective, one prompt template source, no dead data keys."""
