@@ -255,104 +255,101 @@ def test_prompt_length_is_derived_from_the_data_and_never_cuts_a_training_prompt
       train_lib.prompt_length(cfg, tok, instructions)
 
 
-def test_llm_width_and_layers_resize_the_preset_keeping_its_head_size_and_ratios():
-  """`model.llm_width` / `model.llm_layers` (the laptop recipe's capacity lever, docs/laptop.md):
-  a wider `mini` keeps head size 32, 2 query heads per KV head and FFN = 3 x width; bad sizes
-  and a pretrained LLM are refused with the field named."""
+def _model_config_builder():
+  """(configs.mjx, build): build(cfg) is `train.build_model_config` of cfg with a tokenizer for one
+  instruction, the set-up that the model-resizing tests below share."""
   sys.path.insert(0, str(REPO))
   from configs import mjx
   from ddvla_jax import text
   from ddvla_jax import train as train_lib
+  instructions = ["pick up the bowl"]
+  template = mjx.get_config("mini").model.prompt_template
+  tok = text.BuiltinTextTokenizer.build_for_prompts(instructions, template=template)
+  return mjx, lambda cfg: train_lib.build_model_config(cfg, tok, instructions)
+
+
+def test_llm_width_and_layers_resize_the_preset_keeping_its_head_size_and_ratios():
+  """`model.llm_width` / `model.llm_layers` (the laptop recipe's capacity lever, docs/laptop.md):
+  a wider `mini` keeps head size 32, 2 query heads per KV head and FFN = 3 x width; bad sizes
+  and a pretrained LLM are refused with the field named."""
+  mjx, build = _model_config_builder()
   from ddvla_jax.models import vla as vla_lib
   from ddvla_jax.train import TrainingError
-  instructions = ["pick up the bowl"]
   cfg = mjx.get_config("mini")
-  tok = text.BuiltinTextTokenizer.build_for_prompts(instructions, template=cfg.model.prompt_template)
-  base = train_lib.build_model_config(cfg, tok, instructions).llm
+  base = build(cfg).llm
   assert (base.hidden_size, base.num_layers, base.num_heads, base.num_kv_heads, base.intermediate_size) == \
       (128, 4, 4, 2, 384)
   cfg.model.llm_width, cfg.model.llm_layers = 192, 6
-  llm = train_lib.build_model_config(cfg, tok, instructions).llm
+  llm = build(cfg).llm
   assert (llm.hidden_size, llm.num_layers, llm.num_heads, llm.num_kv_heads, llm.head_dim, llm.intermediate_size) == \
       (192, 6, 6, 3, 32, 576)
   assert llm.vocab_size == base.vocab_size
   # the resized network builds: 6 layers of d 192 against 4 of d 128 (shapes only, no init compute)
   n = {c: vla_lib.param_count(jax.eval_shape(lambda c=c: vla_lib.init_params(c, jax.random.key(0))))
-       for c in (train_lib.build_model_config(mjx.get_config("mini"), tok, instructions),
-                 train_lib.build_model_config(cfg, tok, instructions))}
+       for c in (build(mjx.get_config("mini")), build(cfg))}
   (n_base, n_wide) = n.values()
   assert 3 * n_base > n_wide > 1.5 * n_base, n  # 1.44 M -> 3.48 M
   cfg.model.llm_width = 160  # 5 heads of 32: not a whole number of KV groups of 2
   with pytest.raises(TrainingError, match="model.llm_width=160 must be a multiple"):
-    train_lib.build_model_config(cfg, tok, instructions)
+    build(cfg)
   cfg.model.llm_width = -1
   with pytest.raises(TrainingError, match="model.llm_width=-1"):
-    train_lib.build_model_config(cfg, tok, instructions)
+    build(cfg)
   cfg.model.llm_width, cfg.model.init_from = 192, "/some/openvla"
   with pytest.raises(TrainingError, match="resize a randomly initialized LLM"):
-    train_lib.build_model_config(cfg, tok, instructions)
+    build(cfg)
 
 
 def test_vision_stem_sets_every_tower_and_refuses_what_cannot_be_built():
   """`model.vision_stem` (a laptop-recipe lever, docs/laptop.md) reaches every tower of the
   preset; an unknown stem, a conv stem on a patch size that is not a power of 2, and a conv
   stem with a pretrained init are refused with the field named."""
-  sys.path.insert(0, str(REPO))
-  from configs import mjx
-  from ddvla_jax import text
-  from ddvla_jax import train as train_lib
+  mjx, build = _model_config_builder()
   from ddvla_jax.train import TrainingError
-  instructions = ["pick up the bowl"]
   cfg = mjx.get_config("mini")
-  tok = text.BuiltinTextTokenizer.build_for_prompts(instructions, template=cfg.model.prompt_template)
-  assert [v.stem for v in train_lib.build_model_config(cfg, tok, instructions).vision] == ["patch"]
+  assert [v.stem for v in build(cfg).vision] == ["patch"]
   cfg.model.vision_stem = "conv"
-  assert {v.stem for v in train_lib.build_model_config(cfg, tok, instructions).vision} == {"conv"}
+  assert {v.stem for v in build(cfg).vision} == {"conv"}
   small = mjx.get_config("small")
   small.model.vision_stem = "conv"
-  assert [v.stem for v in train_lib.build_model_config(small, tok, instructions).vision] == ["conv", "conv"]
+  assert [v.stem for v in build(small).vision] == ["conv", "conv"]
   cfg.model.vision_stem = "resnet"
   with pytest.raises(TrainingError, match="model.vision_stem='resnet' is not one of"):
-    train_lib.build_model_config(cfg, tok, instructions)
+    build(cfg)
   cfg.model.vision_stem = "conv"
   cfg.model.init_from = "/some/openvla"
   with pytest.raises(TrainingError, match="has no pretrained weights"):
-    train_lib.build_model_config(cfg, tok, instructions)
+    build(cfg)
   seven = mjx.get_config("openvla_7b")  # patch 14
   seven.model.vision_stem = "conv"
   with pytest.raises(TrainingError, match="power of 2"):
-    train_lib.build_model_config(seven, tok, instructions)
+    build(seven)
 
 
 def test_patch_size_resizes_every_tower_and_refuses_what_cannot_be_built():
   """`model.patch_size` (0: the preset's) sets every tower's patch, so that a finer image grid is a
   flag (the laptop recipe's localization lever, docs/laptop.md); a size that does not tile the image,
   a negative one, and any change with a pretrained init are refused with the field named."""
-  sys.path.insert(0, str(REPO))
-  from configs import mjx
-  from ddvla_jax import text
-  from ddvla_jax import train as train_lib
+  mjx, build = _model_config_builder()
   from ddvla_jax.train import TrainingError
-  instructions = ["pick up the bowl"]
   cfg = mjx.get_config("mini")
-  tok = text.BuiltinTextTokenizer.build_for_prompts(instructions, template=cfg.model.prompt_template)
   assert cfg.model.patch_size == 0
-  assert [v.patch_size for v in train_lib.build_model_config(cfg, tok, instructions).vision] == [16]
+  assert [v.patch_size for v in build(cfg).vision] == [16]
   cfg.model.patch_size = 8
-  (tower,) = train_lib.build_model_config(cfg, tok, instructions).vision
+  (tower,) = build(cfg).vision
   assert (tower.patch_size, tower.image_size) == (8, 64)
   small = mjx.get_config("small")
   small.model.patch_size = 8
-  assert [v.patch_size for v in train_lib.build_model_config(small, tok, instructions).vision] == [8, 8]
+  assert [v.patch_size for v in build(small).vision] == [8, 8]
   cfg.model.patch_size = 12  # 64 / 12 is not whole
   with pytest.raises(TrainingError, match="model.patch_size=12 does not tile the towers' 64 px images"):
-    train_lib.build_model_config(cfg, tok, instructions)
+    build(cfg)
   cfg.model.patch_size = -8
   with pytest.raises(TrainingError, match="model.patch_size=-8"):
-    train_lib.build_model_config(cfg, tok, instructions)
+    build(cfg)
   cfg.model.patch_size, cfg.model.init_from = 8, "/some/openvla"
   with pytest.raises(TrainingError, match="model.patch_size=8 changes the towers of a pretrained init"):
-    train_lib.build_model_config(cfg, tok, instructions)
+    build(cfg)
 
 
 def test_mjx_and_libero_configs_share_one_base_and_differ_only_in_their_data():
