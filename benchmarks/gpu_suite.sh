@@ -31,6 +31,7 @@ case "$PART" in env|train_eval|latency|decode|decode_batch|decode_extra|quant|qu
 OUT=${OUT:-/tmp/gpu_out}; mkdir -p "$OUT"
 # The device returns at most 8 files of $OUT (16 MiB each): with BUNDLE=1 (default) the parts
 # write to a /tmp/gpu_raw.* dir and, after every step, everything is packed into $OUT/results.tgz
+# (but the videos, into $OUT/videos.tgz, in 15 MiB pieces .part00, ... when bigger)
 # (so a command cut at its limit still returns what its finished steps wrote), and the JAX
 # compilation cache into $OUT/jaxcache-<card>.tgz (<card>: the GPU's name, e.g. nvidia_h200),
 # cut into 15 MiB pieces .part00, .part01, ... when it is bigger. Compiled programs only load
@@ -61,19 +62,34 @@ elif ls jaxcache_carry/jaxcache-* >/dev/null 2>&1; then
   echo "compile cache not seeded: jaxcache_carry/ holds $(ls jaxcache_carry | tr '\n' ' ')but this card is $CARD"
 fi
 CACHE_SIG=""
-pack() {  # results (and the compile cache, if small enough) into $FINAL_OUT; a no-op without BUNDLE
+VIDEO_SIG=""
+ship() {  # ship TGZ NAME: move TGZ to $FINAL_OUT/NAME, or in 15 MiB pieces NAME.part00, ... when bigger
+  local mb=$(( $(stat -c %s "$1" 2>/dev/null || echo 0) / 1048576 ))
+  rm -f "$FINAL_OUT/$2" "$FINAL_OUT/$2".part*
+  if [ "$mb" -lt 15 ]; then mv "$1" "$FINAL_OUT/$2"
+  else split -b 15M -d "$1" "$FINAL_OUT/$2.part" && rm -f "$1"; fi
+  echo "$mb"
+}
+pack() {  # results, videos and the compile cache into $FINAL_OUT; a no-op without BUNDLE
   [ "$OUT" = "$FINAL_OUT" ] && return 0
-  tar czf "$FINAL_OUT/results.tgz.tmp" -C "$OUT" . && mv "$FINAL_OUT/results.tgz.tmp" "$FINAL_OUT/results.tgz"
+  # The videos travel apart: an eval's GIFs (no ffmpeg on the GPU image) reach ~24 MB, and one
+  # results.tgz over the 16 MiB a returned file may be would lose every result with them.
+  tar czf "$FINAL_OUT/results.tgz.tmp" --exclude='*.gif' --exclude='*.mp4' -C "$OUT" . && \
+    mv "$FINAL_OUT/results.tgz.tmp" "$FINAL_OUT/results.tgz"
+  local vids; vids=$(cd "$OUT" && find . \( -name '*.gif' -o -name '*.mp4' \) | sort)
+  if [ -n "$vids" ]; then
+    local vsig; vsig=$(cd "$OUT" && ls -l --time-style=+%s $vids | md5sum)
+    if [ "$vsig" != "$VIDEO_SIG" ]; then
+      VIDEO_SIG=$vsig
+      (cd "$OUT" && tar czf "$OUT.videos.tgz" $vids) && ship "$OUT.videos.tgz" videos.tgz > /dev/null
+    fi
+  fi
   # The cache is packed again only when its listing changed: it can be far bigger than the results.
   local sig; sig=$(ls -l --time-style=+%s "$JAX_COMPILATION_CACHE_DIR" | md5sum)
   [ "$sig" = "$CACHE_SIG" ] && return 0
   CACHE_SIG=$sig
-  local name="jaxcache-$CARD.tgz"
   tar czf "$OUT.cache.tgz" -C "$JAX_COMPILATION_CACHE_DIR" . 2>/dev/null
-  local mb=$(( $(stat -c %s "$OUT.cache.tgz" 2>/dev/null || echo 0) / 1048576 ))
-  rm -f "$FINAL_OUT/$name" "$FINAL_OUT/$name".part*
-  if [ "$mb" -lt 15 ]; then mv "$OUT.cache.tgz" "$FINAL_OUT/$name"
-  else split -b 15M -d "$OUT.cache.tgz" "$FINAL_OUT/$name.part" && rm -f "$OUT.cache.tgz"; fi
+  local mb; mb=$(ship "$OUT.cache.tgz" "jaxcache-$CARD.tgz")
   echo "compile cache ($CARD): $(ls "$JAX_COMPILATION_CACHE_DIR" | wc -l) entries, ${mb} MiB packed" | tee "$FINAL_OUT/cache_size.txt"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/nvidia_smi.txt" 2>/dev/null && cat "$OUT/nvidia_smi.txt"

@@ -640,6 +640,39 @@ def test_gpu_suite_bundles_its_files_and_carries_the_compile_cache(tmp_path):
   assert (jc / "big").stat().st_size == 20 << 20
 
 
+def test_gpu_suite_returns_results_without_the_videos_that_would_push_them_over_the_file_limit(tmp_path):
+  """An eval with --video on a GPU without ffmpeg writes GIFs (~2.4 MB a task): on 2026-12-23 they
+  made results.tgz bigger than the 16 MiB a returned file may be, and the whole run's results were
+  left behind. The results come back without the videos, and the videos in pieces of their own."""
+  import subprocess
+  import tarfile
+  shim = tmp_path / "bin"
+  shim.mkdir()
+  # A stand-in benchmark that writes its JSON and 20 MiB of (incompressible) videos beside it.
+  (shim / "python3").write_text(
+      '#!/bin/sh\nwhile [ $# -gt 0 ]; do [ "$1" = "--out" ] && d=$(dirname "$2"); shift; done\n'
+      'mkdir -p "$d/eval_x" && echo "{}" > "$d/eval_x/results.json" && '
+      'head -c 10485760 /dev/urandom > "$d/eval_x/task00.gif" && head -c 10485760 /dev/urandom > "$d/eval_x/task01.mp4"\n')
+  (shim / "python3").chmod(0o755)
+  env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"),
+             JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jaxcache"))
+  r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_suite.sh"), "train"], cwd=tmp_path, env=env,
+                     capture_output=True, text=True, timeout=60)
+  assert r.returncode == 0, r.stderr
+  out = tmp_path / "out"
+  assert (out / "results.tgz").stat().st_size < 1 << 20
+  with tarfile.open(out / "results.tgz") as t:
+    names = t.getnames()
+  assert "./eval_x/results.json" in names and not any(n.endswith((".gif", ".mp4")) for n in names), names
+  pieces = sorted(p.name for p in out.iterdir() if p.name.startswith("videos"))
+  assert pieces == ["videos.tgz.part00", "videos.tgz.part01"], pieces
+  assert all((out / p).stat().st_size <= 15 << 20 for p in pieces)
+  joined = tmp_path / "videos.tgz"
+  joined.write_bytes(b"".join((out / p).read_bytes() for p in pieces))
+  with tarfile.open(joined) as t:
+    assert sorted(t.getnames()) == ["./eval_x/task00.gif", "./eval_x/task01.mp4"]
+
+
 def test_scripts_use_the_installed_library_not_sys_path():
   """Scripts run as `python benchmarks/x.py` import ddvla_jax as installed; none edits sys.path or
   keeps its own device table or report writer."""

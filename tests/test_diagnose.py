@@ -92,3 +92,82 @@ def test_success_by_position_finds_the_body_that_decides_success(tmp_path):
   assert json.load(open(tmp_path / "out" / "by_position.json"))["tasks"][1]["best"] == "bowl_a.y"
   assert (tmp_path / "out" / "by_position.png").stat().st_size > 10_000
   assert layout.main([str(tmp_path / "missing.json"), f"--out={tmp_path / 'o2'}"]) == 2
+
+
+def test_visibility_projects_like_a_pinhole_and_finds_the_grasp_step():
+  from ddvla_jax.evaluation import visibility
+  # A camera at the origin looking down -z with identity axes; fovy 90 degrees: f = size / 2.
+  cam_pos, cam_mat = np.zeros(3), np.eye(3)
+  uv = visibility.project(np.array([[0.0, 0.0, -2.0], [0.5, 0.25, -1.0], [0.0, 0.0, 1.0]]), cam_pos, cam_mat, 90.0, 64)
+  np.testing.assert_allclose(uv[0], [0.0, 0.0], atol=1e-9)
+  np.testing.assert_allclose(uv[1], [16.0, -8.0], rtol=1e-9)  # image v grows downwards
+  assert np.isnan(uv[2]).all()  # behind the camera
+  # 1 cm along x at 1 m depth is f * 0.01 px; along y (the world axis) it is the camera's -v.
+  px = visibility.shift_pixels(np.array([0.0, 0.0, -1.0]), cam_pos, cam_mat, 90.0, 128, 0.01)
+  assert abs(px["x"] - 0.64) < 1e-3 and abs(px["y"] - 0.64) < 1e-3
+  # Rotating the camera 90 degrees about z swaps which world axis moves u.
+  rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+  uv = visibility.project(np.array([0.5, 0.0, -1.0]), cam_pos, rot, 90.0, 64)
+  np.testing.assert_allclose(uv, [0.0, 16.0], atol=1e-9)
+  # The grasp step: the first step whose gripper sign differs from the first, padding ignored.
+  g = np.array([[-1, -1, -1], [-1, 1, -1], [1, 1, -1], [1, 1, 1]], float)  # [T=4, B=3]
+  actions = np.zeros((4, 3, 7))
+  actions[..., 6] = g
+  done = np.zeros((4, 3), bool)
+  done[3, 2] = True  # episode 2 ends before it closes
+  np.testing.assert_array_equal(visibility._grasp_steps(actions, done), [2, 1, -1])
+
+
+def test_visibility_cli_refuses_bad_sizes_and_inits(tmp_path):
+  from ddvla_jax.evaluation import visibility
+  for argv, msg in ((["--sizes=64,x"], "comma-separated integers"), (["--sizes=0"], "positive"),
+                    (["--inits=51"], "1..50")):
+    with pytest.raises(SystemExit) as e:
+      visibility.main(argv + [f"--out={tmp_path}"])
+    assert msg in str(e.value)
+
+
+def test_policy_success_is_split_by_where_the_blind_replay_wins(tmp_path):
+  """A policy that succeeds exactly where the blind replay does scores 100% on those cells and 0% on
+  the others; a second run that fails everywhere halves both; the CLI reads a measured
+  visibility.json and refuses results of another eval set-up."""
+  import json
+  from ddvla_jax.evaluation import visibility
+  blind_ok = lambda t, i: i % 5 != 0  # 10 of 50 inits lost by the blind replay, on both tasks
+  blind = {"suite": "spatial", "inits_per_task": 50, "success": 0.8,
+           "tasks": [{"task_id": t, "name": f"t{t}", "success": 0.8, "success_by_init": [blind_ok(t, i) for i in range(50)]}
+                     for t in (0, 4)]}
+  follows = _mjx_results(blind_ok)
+  c = visibility.against_blind(blind, [follows])
+  assert (c["cells_blind_ok"], c["cells_blind_fail"]) == (80, 20)
+  assert c["policy_where_blind_ok"] == 1.0 and c["policy_where_blind_fails"] == 0.0 and c["policy"] == 0.8
+  c = visibility.against_blind(blind, [follows, _mjx_results(lambda t, i: False)])
+  assert c["policy_where_blind_ok"] == 0.5 and c["per_task"] == [0.4, 0.4]
+  measured = tmp_path / "visibility.json"
+  measured.write_text(json.dumps({"rows": [], "blind": blind}))
+  res_file = tmp_path / "r.json"
+  res_file.write_text(json.dumps(follows))
+  assert visibility.main([f"--measured={measured}", f"--out={tmp_path / 'o'}", "--results", str(res_file)]) == 0
+  written = json.loads((tmp_path / "o" / "visibility.json").read_text())
+  assert written["against_blind"]["policy_where_blind_ok"] == 1.0
+  assert "100.0% on the 80 (task, init) cells" in (tmp_path / "o" / "visibility.md").read_text()
+  other = tmp_path / "goal.json"
+  other.write_text(json.dumps(_mjx_results(blind_ok, suite="goal")))
+  with pytest.raises(SystemExit, match="blind replay is of suite 'spatial'"):
+    visibility.main([f"--measured={measured}", f"--out={tmp_path / 'o2'}", "--results", str(other)])
+  with pytest.raises(SystemExit, match="not a visibility.json"):
+    visibility.main([f"--measured={res_file}", f"--out={tmp_path / 'o3'}"])
+
+
+@pytest.mark.slow
+def test_blind_replay_runs_the_mean_trajectory_and_applies_the_transform():
+  """On init 0 of every spatial task the blind replay wins most tasks (84.6% over all 500 inits,
+  `benchmarks/results/mjx_spatial_blind_replay/`); a transform that zeroes the motion keeps the arm
+  at home, so nothing succeeds."""
+  import jax.numpy as jnp
+  from ddvla_jax.evaluation import visibility
+  r = visibility.blind_replay("spatial", inits=1)
+  assert len(r["tasks"]) == 10 and all(len(t["success_by_init"]) == 1 for t in r["tasks"])
+  assert r["success"] >= 0.6
+  still = visibility.blind_replay("spatial", inits=1, transform=lambda a: a.at[:, :6].set(0.0))
+  assert still["success"] == 0.0

@@ -1,0 +1,308 @@
+"""How many pixels does an init state's noise move the object a policy must grasp?
+
+    python -m ddvla_jax.evaluation.visibility --suite=spatial --body=bowl_a --sizes=64,128 --out=DIR
+
+The by-position diagnosis (`evaluation/layout.py`) found that success follows the target's
+displacement within its +-noise: the policy's grasp lands where the mean layout puts the object.
+Whether a policy *could* localize it depends on how far that displacement moves the object in
+the images it sees. This module answers that geometrically, with no model: for every (task,
+init) it places the cameras as MuJoCo does (at the init state, and at the step where the
+scripted expert first closes the gripper, when the wrist camera is closest), projects the
+object's centre and the centre moved by `--shift` metres along world x and y through each
+pinhole camera (`cam_fovy`, square images), and reports the image motion in pixels per image
+size, beside the object's apparent width.
+
+It also measures what not localizing costs (`blind_replay`): the expert is run on the layout's
+mean (every placed body without its init noise) and its actions are replayed open loop on each
+real init state. The arm moves exactly as in the mean layout, so the replay succeeds only where
+the displacements happen to be within the task's tolerance: the success of a policy that has
+learned the mean trajectory and sees nothing. Per task beside a policy's success, it tells how
+much of that success a blind policy would have had.
+
+Writes DIR/visibility.json and DIR/visibility.md.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from typing import Dict, Sequence
+
+import numpy as np
+
+PHASES = ("init", "grasp")
+
+
+def project(p_world: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float,
+            size: int) -> np.ndarray:
+  """[..., 3] world points -> [..., 2] pixel coordinates (u right, v down from the image centre)
+  in a square `size` image of a MuJoCo camera (looks along -z of its frame, y up; cam_mat [3, 3]
+  has the camera axes as columns). Points behind the camera give NaN."""
+  rel = (np.asarray(p_world, np.float64) - cam_pos) @ np.asarray(cam_mat, np.float64)  # camera frame
+  depth = -rel[..., 2]
+  f = (size / 2.0) / np.tan(np.deg2rad(fovy_deg) / 2.0)
+  with np.errstate(divide="ignore", invalid="ignore"):
+    uv = np.stack([f * rel[..., 0] / depth, -f * rel[..., 1] / depth], -1)
+  return np.where((depth > 0)[..., None], uv, np.nan)
+
+
+def shift_pixels(p: np.ndarray, cam_pos, cam_mat, fovy_deg: float, size: int, shift: float) -> Dict[str, float]:
+  """Image motion (px) of the point p [3] moved by `shift` m along world x and along y."""
+  base = project(p, cam_pos, cam_mat, fovy_deg, size)
+  out = {}
+  for k, ax in enumerate("xy"):
+    d = np.zeros(3)
+    d[k] = shift
+    out[ax] = float(np.linalg.norm(project(p + d, cam_pos, cam_mat, fovy_deg, size) - base))
+  return out
+
+
+def _grasp_steps(actions: np.ndarray, done: np.ndarray) -> np.ndarray:
+  """actions [T, B, 7], done [T, B] -> [B] the first step whose gripper command differs from the
+  episode's first (the expert starts open and closes once to grasp); -1 if it never does."""
+  g = np.sign(actions[..., 6])
+  changed = (g != g[:1]) & ~done
+  return np.where(changed.any(0), changed.argmax(0), -1)
+
+
+def measure(suite: str, body: str, sizes: Sequence[int], shift: float = 0.01,
+            inits: int = 50, seed: int = 0) -> Dict:
+  """Per camera, phase and image size: mean / min / max pixels moved by `shift` m along x and y,
+  and the object's apparent width in px (its geom's bounding radius), over every (task, init)
+  whose plan grasps `body`."""
+  import mujoco
+  from ddvla_jax.envs.expert import run_expert
+  from ddvla_jax.envs.suite import make_env
+  env = make_env(suite, image_size=1, render=False, seed=seed)  # 1 px: the recorded (blank) frames stay small
+  m = env.mj_model
+  bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+  if bid < 0:
+    raise ValueError(f"body {body!r} not in the {suite} scene")
+  gids = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == bid]
+  radius = float(max(m.geom_rbound[g] for g in gids)) if gids else 0.0
+  T = env.num_tasks
+  task_ids = np.repeat(np.arange(T), inits).astype(np.int32)
+  init_ids = np.tile(np.arange(inits), T).astype(np.int32)
+  _, traj = run_expert(env, task_ids, init_ids, record=True)
+  joints = np.asarray(traj["joint_state"])
+  steps = _grasp_steps(np.asarray(traj["actions"]), np.asarray(traj["done"]))
+  if (steps < 0).any():
+    raise RuntimeError(f"the expert never closed the gripper in {int((steps < 0).sum())} episodes")
+  qpos0 = np.asarray(env._init_qpos)
+  bpos = np.asarray(env._init_body_pos)
+  cams = {c: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in env.cameras}
+  d = mujoco.MjData(m)
+  rows = {}  # (camera, phase, size) -> list of (x px, y px, width px)
+  for b, (t, i) in enumerate(zip(task_ids, init_ids)):
+    m.body_pos[:] = bpos[t, i]
+    for phase in PHASES:
+      d.qpos[:] = qpos0[t, i]
+      if phase == "grasp":
+        d.qpos[env.ridx.arm_qadr] = joints[steps[b], b]
+      mujoco.mj_forward(m, d)
+      p = d.xpos[bid].copy()
+      for c, cid in cams.items():
+        cp, cm = d.cam_xpos[cid].copy(), d.cam_xmat[cid].reshape(3, 3).copy()
+        depth = float(-((p - cp) @ cm)[2])
+        for s in sizes:
+          px = shift_pixels(p, cp, cm, float(m.cam_fovy[cid]), int(s), shift)
+          f = (s / 2.0) / np.tan(np.deg2rad(float(m.cam_fovy[cid])) / 2.0)
+          rows.setdefault((c, phase, int(s)), []).append((px["x"], px["y"], 2 * radius * f / depth, depth))
+  out = {"suite": suite, "body": body, "shift_m": shift, "inits_per_task": inits, "seed": seed,
+         "tasks": T, "episodes": int(len(task_ids)), "grasp_step_mean": float(steps.mean()), "rows": []}
+  for (c, phase, s), v in sorted(rows.items()):
+    a = np.asarray(v)
+    out["rows"].append({"camera": c, "phase": phase, "size": s,
+                        **{f"px_{ax}_{st}": float(fn(a[:, k])) for k, ax in enumerate("xy")
+                           for st, fn in (("mean", np.nanmean), ("min", np.nanmin), ("max", np.nanmax))},
+                        "width_px_mean": float(np.nanmean(a[:, 2])), "depth_m_mean": float(np.nanmean(a[:, 3]))})
+  return out
+
+
+def blind_replay(suite: str, inits: int = 50, seed: int = 0, transform=None) -> Dict:
+  """Per task: successes of the mean layout's expert actions replayed open loop on init states
+  0..inits-1 of the `seed` tables (`transform`: [B, 7] -> [B, 7] applied to each step's actions,
+  e.g. the tokenizer's round trip). Returns {"suite", "inits_per_task", "seed", "tasks": [{"task_id",
+  "name", "success", "success_by_init" [inits] bool}], "success"}."""
+  import jax.numpy as jnp
+  from ddvla_jax.envs.expert import run_expert
+  from ddvla_jax.envs.suite import Env, make_env
+  env = make_env(suite, image_size=1, render=False, seed=seed)  # 1 px: the recorded (blank) frames stay small
+  mean = Env(suite, image_size=1, render=False, seed=seed)  # its own instance: the cached env is left as it is
+  mean.spec = dataclasses.replace(mean.spec, tasks=[dataclasses.replace(t, noise=0.0) for t in mean.spec.tasks])
+  mean._build_inits()  # stacked bodies keep their +-4 mm on their support (suite.layout_positions)
+  T = env.num_tasks
+  task_ids = np.repeat(np.arange(T), inits).astype(np.int32)
+  init_ids = np.tile(np.arange(inits), T).astype(np.int32)
+  _, traj = run_expert(mean, task_ids, init_ids, record=True)
+  actions = np.array(traj["actions"])                         # [S, B, 7]
+  done = np.asarray(traj["done"])                              # [S, B]: padding after the episode
+  last = np.maximum((~done).sum(0) - 1, 0)                     # [B] the episode's last step
+  hold = np.zeros_like(actions[0])
+  hold[:, 6] = actions[last, np.arange(len(last)), 6]          # still, the last gripper command kept
+  actions = np.where(done[..., None], hold[None], actions)
+  state = env.reset(None, task_ids, init_ids)
+  limit = int(np.max(env.max_steps(task_ids)))
+  for k in range(limit):
+    a = jnp.asarray(actions[k] if k < len(actions) else hold)
+    state = env.step(state, a if transform is None else transform(a))
+    if bool(np.all(np.asarray(state.done))):
+      break
+  ok = np.asarray(state.success).reshape(T, inits)
+  return {"suite": suite, "inits_per_task": inits, "seed": seed, "success": float(ok.mean()),
+          "tasks": [{"task_id": t, "name": env.task_names[t], "success": float(ok[t].mean()),
+                     "success_by_init": ok[t].tolist()} for t in range(T)]}
+
+
+def quantized(suite: str, inits: int = 50, seed: int = 0, num_bins: int = 256) -> Dict:
+  """What the action tokens alone cost: success of the scripted expert, closed loop, when every
+  action it sends goes through the action tokenizer first (bins fitted, as in training, at the
+  q01 / q99 of the expert's own actions: values outside are clipped), and of the blind replay
+  with its actions so quantized. Returns {"closed_loop": success, "blind": success,
+  "per_task": [[closed, blind] per task], "num_bins", "bounds": [low, high]}."""
+  import jax.numpy as jnp
+  from ddvla_jax.envs.expert import Expert, run_expert
+  from ddvla_jax.envs.suite import make_env
+  from ddvla_jax.tokenizer import ActionTokenizer
+  env = make_env(suite, image_size=1, render=False, seed=seed)
+  T = env.num_tasks
+  task_ids = np.repeat(np.arange(T), inits).astype(np.int32)
+  init_ids = np.tile(np.arange(inits), T).astype(np.int32)
+  _, traj = run_expert(env, task_ids, init_ids, record=True)
+  valid = ~np.asarray(traj["done"])
+  tok = ActionTokenizer.fit(np.asarray(traj["actions"])[valid], num_bins=num_bins)
+  roundtrip = lambda a: tok.decode(tok.encode(a))
+  expert = Expert(env)
+  state = env.reset(None, task_ids, init_ids)
+  es = expert.init(state)
+  for _ in range(int(np.max(env.max_steps(task_ids)))):
+    a, es = expert.act(state, es)
+    state = env.step(state, roundtrip(a))
+    if bool(np.all(np.asarray(state.done))):
+      break
+  closed = np.asarray(state.success).reshape(T, inits).mean(1)
+  blind = blind_replay(suite, inits, seed, transform=roundtrip)
+  return {"num_bins": num_bins, "closed_loop": float(closed.mean()), "blind": blind["success"],
+          "per_task": [[float(c), t["success"]] for c, t in zip(closed, blind["tasks"])],
+          "bounds": [np.asarray(tok.low).tolist(), np.asarray(tok.high).tolist()]}
+
+
+def against_blind(blind: Dict, runs: Sequence[Dict]) -> Dict:
+  """Policy success (MJX results dicts of one suite, the blind replay's init states) split by whether
+  the blind replay succeeded at the same (task, init): {"runs", "cells_blind_ok", "cells_blind_fail",
+  "policy", "policy_where_blind_ok", "policy_where_blind_fails"}. A policy that localizes the object
+  succeeds where the blind replay fails; one that executes the mean trajectory well succeeds where
+  it does not fail."""
+  from ddvla_jax.evaluation.flags import EvalError
+  from ddvla_jax.evaluation.layout import successes_by_init
+  s = successes_by_init(runs)
+  n = blind["inits_per_task"]
+  if s["suite"] != blind["suite"] or s["perturbation"] or list(s["init_ids"]) != list(range(n)):
+    raise EvalError(f"the blind replay is of suite {blind['suite']!r}, inits 0-{n - 1}, no perturbation; the "
+                    f"results are of {s['suite']!r}, perturbation {s['perturbation']!r}, {len(s['init_ids'])} inits")
+  by_id = {t["task_id"]: t["success_by_init"] for t in blind["tasks"]}
+  missing = sorted(set(s["task_ids"]) - set(by_id))
+  if missing:
+    raise EvalError(f"the blind replay has no task(s) {missing}")
+  ok = np.array([by_id[t] for t in s["task_ids"]], bool)
+  rate = s["count"] / s["runs"]
+  return {"runs": s["runs"], "task_ids": list(s["task_ids"]), "per_task": rate.mean(1).tolist(), "cells_blind_ok": int(ok.sum()), "cells_blind_fail": int((~ok).sum()),
+          "policy": float(rate.mean()), "policy_where_blind_ok": float(rate[ok].mean()) if ok.any() else None,
+          "policy_where_blind_fails": float(rate[~ok].mean()) if (~ok).any() else None}
+
+
+def markdown(res: Dict) -> str:
+  cm = res["shift_m"] * 100
+  lines = [f"| camera | phase | image | px per {cm:g} cm along x (mean, min-max) | along y | "
+           f"{res['body']} width (px) | depth (m) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+  for r in res["rows"]:
+    lines.append(f"| {r['camera']} | {r['phase']} | {r['size']} px | {r['px_x_mean']:.2f} ({r['px_x_min']:.2f}-"
+                 f"{r['px_x_max']:.2f}) | {r['px_y_mean']:.2f} ({r['px_y_min']:.2f}-{r['px_y_max']:.2f}) | "
+                 f"{r['width_px_mean']:.1f} | {r['depth_m_mean']:.2f} |")
+  return "\n".join(lines) + "\n"
+
+
+def report(res: Dict) -> str:
+  """The markdown of a `main` result: the pixel table, the blind replay per task (beside the
+  policies' per-task success when given), the split against it and the tokenizer's cost."""
+  table = markdown(res) if res.get("rows") else ""
+  b = res["blind"]
+  c = res.get("against_blind")
+  head = "| task | blind success |" + (f" policies ({c['runs']} runs) |" if c else "")
+  table += (f"\nMean-layout expert replayed open loop on the real init states (blind): {b['success']:.1%} over "
+            f"{len(b['tasks']) * b['inits_per_task']} episodes\n\n{head}\n| --- | --- |{' --- |' if c else ''}\n")
+  per_task = dict(zip(c["task_ids"], c["per_task"])) if c else {}
+  for t in b["tasks"]:
+    pol = (f" {per_task[t['task_id']]:.1%} |" if t["task_id"] in per_task else " - |") if c else ""
+    table += f"| {t['task_id']} {t['name']} | {sum(t['success_by_init'])}/{len(t['success_by_init'])} |{pol}\n"
+  if c:
+    table += (f"\nPolicies ({c['runs']} results files): {c['policy']:.1%} in all, {c['policy_where_blind_ok']:.1%} on "
+              f"the {c['cells_blind_ok']} (task, init) cells the blind replay wins, {c['policy_where_blind_fails']:.1%} "
+              f"on the {c['cells_blind_fail']} it loses\n")
+  q = res.get("quantized")
+  if q:
+    table += (f"\nThrough the action tokenizer ({q['num_bins']} bins at the expert's q01 / q99): expert closed loop "
+              f"{q['closed_loop']:.1%}, blind replay {q['blind']:.1%}\n")
+  return table
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--suite", default="spatial")
+  ap.add_argument("--body", default="bowl_a", help="the object the tasks grasp")
+  ap.add_argument("--sizes", default="64,128", help="image sizes (px), comma-separated")
+  ap.add_argument("--shift", type=float, default=0.01, help="displacement (m) to measure")
+  ap.add_argument("--inits", type=int, default=50)
+  ap.add_argument("--out", required=True)
+  ap.add_argument("--results", nargs="*", default=[],
+                  help="MJX results.json files of policies (one eval set-up): their success where the blind "
+                       "replay succeeds and where it fails")
+  ap.add_argument("--measured", default=None,
+                  help="a visibility.json written before: reuse its measurements (seconds instead of minutes "
+                       "of physics) and only compare the --results against it")
+  a = ap.parse_args(argv)
+  try:
+    sizes = [int(s) for s in a.sizes.split(",") if s]
+  except ValueError:
+    sys.exit(f"visibility: --sizes must be comma-separated integers, got {a.sizes!r}")
+  if not sizes or min(sizes) <= 0:
+    sys.exit(f"visibility: --sizes must be positive, got {a.sizes!r}")
+  if not 1 <= a.inits <= 50:
+    sys.exit(f"visibility: --inits must be in 1..50, got {a.inits}")
+  from ddvla_jax.evaluation import results as results_lib
+  from ddvla_jax.evaluation.flags import EvalError
+  try:
+    runs = [results_lib.read_results(f) for f in a.results]
+  except (OSError, EvalError) as e:
+    sys.exit(f"visibility: {e}")
+  if a.measured:
+    try:
+      with open(a.measured, encoding="utf-8") as f:
+        res = json.load(f)
+      res["blind"]["tasks"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+      sys.exit(f"visibility: --measured {a.measured} is not a visibility.json with a blind replay ({e!r})")
+  else:
+    res = measure(a.suite, a.body, sizes, a.shift, a.inits)
+    res["blind"] = blind_replay(a.suite, a.inits)
+    res["quantized"] = quantized(a.suite, a.inits)
+  res.pop("against_blind", None)
+  if runs:
+    try:
+      res["against_blind"] = against_blind(res["blind"], runs)
+    except EvalError as e:
+      sys.exit(f"visibility: {e}")
+  os.makedirs(a.out, exist_ok=True)
+  with open(os.path.join(a.out, "visibility.json"), "w") as f:
+    json.dump(res, f, indent=1)
+  table = report(res)
+  with open(os.path.join(a.out, "visibility.md"), "w") as f:
+    f.write(table)
+  print(table, end="")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
