@@ -133,16 +133,17 @@ def test_policy_success_is_split_by_where_the_blind_replay_wins(tmp_path):
   visibility.json and refuses results of another eval set-up."""
   import json
   from ddvla_jax.evaluation import visibility
-  blind_ok = lambda t, i: i % 5 != 0  # 10 of 50 inits lost by the blind replay, on both tasks
+  blind_ok = lambda t, i: t == 0 or i % 5 != 0  # task 0 won everywhere, task 4 loses 10 of 50
   blind = {"suite": "spatial", "inits_per_task": 50, "success": 0.8,
            "tasks": [{"task_id": t, "name": f"t{t}", "success": 0.8, "success_by_init": [blind_ok(t, i) for i in range(50)]}
                      for t in (0, 4)]}
   follows = _mjx_results(blind_ok)
   c = visibility.against_blind(blind, [follows])
-  assert (c["cells_blind_ok"], c["cells_blind_fail"]) == (80, 20)
-  assert c["policy_where_blind_ok"] == 1.0 and c["policy_where_blind_fails"] == 0.0 and c["policy"] == 0.8
+  assert (c["cells_blind_ok"], c["cells_blind_fail"]) == (90, 10)
+  assert c["policy_where_blind_ok"] == 1.0 and c["policy_where_blind_fails"] == 0.0 and c["policy"] == 0.9
   c = visibility.against_blind(blind, [follows, _mjx_results(lambda t, i: False)])
-  assert c["policy_where_blind_ok"] == 0.5 and c["per_task"] == [0.4, 0.4]
+  assert c["policy_where_blind_ok"] == 0.5 and c["per_task"] == [0.5, 0.4]
+  assert c["per_task_where_blind_ok"] == [0.5, 0.5] and c["per_task_where_blind_fails"] == [None, 0.0]
   measured = tmp_path / "visibility.json"
   measured.write_text(json.dumps({"rows": [], "blind": blind}))
   res_file = tmp_path / "r.json"
@@ -150,7 +151,8 @@ def test_policy_success_is_split_by_where_the_blind_replay_wins(tmp_path):
   assert visibility.main([f"--measured={measured}", f"--out={tmp_path / 'o'}", "--results", str(res_file)]) == 0
   written = json.loads((tmp_path / "o" / "visibility.json").read_text())
   assert written["against_blind"]["policy_where_blind_ok"] == 1.0
-  assert "100.0% on the 80 (task, init) cells" in (tmp_path / "o" / "visibility.md").read_text()
+  assert "100.0% on the 90 (task, init) cells" in (tmp_path / "o" / "visibility.md").read_text()
+  assert (tmp_path / "o" / "blind_replay.png").stat().st_size > 0
   other = tmp_path / "goal.json"
   other.write_text(json.dumps(_mjx_results(blind_ok, suite="goal")))
   with pytest.raises(SystemExit, match="blind replay is of suite 'spatial'"):

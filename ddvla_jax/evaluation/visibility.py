@@ -28,6 +28,7 @@ import dataclasses
 import json
 import os
 import sys
+import textwrap
 from typing import Dict, Sequence
 
 import numpy as np
@@ -208,7 +209,9 @@ def against_blind(blind: Dict, runs: Sequence[Dict]) -> Dict:
     raise EvalError(f"the blind replay has no task(s) {missing}")
   ok = np.array([by_id[t] for t in s["task_ids"]], bool)
   rate = s["count"] / s["runs"]
-  return {"runs": s["runs"], "task_ids": list(s["task_ids"]), "per_task": rate.mean(1).tolist(), "cells_blind_ok": int(ok.sum()), "cells_blind_fail": int((~ok).sum()),
+  part = lambda m: [float(r[k].mean()) if k.any() else None for r, k in zip(rate, m)]
+  return {"runs": s["runs"], "task_ids": list(s["task_ids"]), "per_task": rate.mean(1).tolist(),
+          "per_task_where_blind_ok": part(ok), "per_task_where_blind_fails": part(~ok), "cells_blind_ok": int(ok.sum()), "cells_blind_fail": int((~ok).sum()),
           "policy": float(rate.mean()), "policy_where_blind_ok": float(rate[ok].mean()) if ok.any() else None,
           "policy_where_blind_fails": float(rate[~ok].mean()) if (~ok).any() else None}
 
@@ -222,6 +225,37 @@ def markdown(res: Dict) -> str:
                  f"{r['px_x_max']:.2f}) | {r['px_y_mean']:.2f} ({r['px_y_min']:.2f}-{r['px_y_max']:.2f}) | "
                  f"{r['width_px_mean']:.1f} | {r['depth_m_mean']:.2f} |")
   return "\n".join(lines) + "\n"
+
+
+def figure(res: Dict, path: str, title: str = "") -> str:
+  """Per task: the blind replay's success beside the policies' success on the cells the replay wins
+  and on those it loses (needs `against_blind`), so the two gaps can be seen at a glance."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  from ddvla_jax import figures
+  b, c = res["blind"], res["against_blind"]
+  tasks = [t for t in b["tasks"] if t["task_id"] in c["task_ids"]]
+  ok = {t["task_id"]: v for t, v in zip(tasks, c["per_task_where_blind_ok"])}
+  bad = {t["task_id"]: v for t, v in zip(tasks, c["per_task_where_blind_fails"])}
+  x = np.arange(len(tasks))
+  fig, ax = plt.subplots(figsize=(10, 4.2))
+  w = 0.27
+  ax.bar(x - w, [t["success"] for t in tasks], w, label="blind replay of the mean trajectory", color="0.65")
+  ax.bar(x, [ok[t["task_id"]] for t in tasks], w, label="policies, on the cells the replay wins", color="tab:blue")
+  ax.bar(x + w, [bad[t["task_id"]] or 0.0 for t in tasks], w, label="policies, on the cells it loses", color="tab:red")
+  for k, t in enumerate(tasks):
+    if bad[t["task_id"]] is None:  # the replay wins every init: nothing to lose there
+      ax.text(x[k] + w, 0.02, "none", rotation=90, ha="center", va="bottom", fontsize=7)
+  ax.set_xticks(x, [f"{t['task_id']} {t['name'][:16]}" for t in tasks], rotation=30, ha="right", fontsize=8)
+  ax.set_ylim(0, 1.05)
+  ax.set_ylabel("success")
+  ax.grid(axis="y", alpha=0.3)
+  ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.32), ncol=3)
+  ax.set_title("\n".join(textwrap.wrap(title, 120)) if title else (f"MJX {b['suite']}: blind {b['success']:.1%}; policies ({c['runs']} runs) "
+                         f"{c['policy_where_blind_ok']:.1%} where it wins, {c['policy_where_blind_fails']:.1%} where it loses"),
+               fontsize=9)
+  return figures.save(fig, path)
 
 
 def report(res: Dict) -> str:
@@ -262,6 +296,7 @@ def main(argv=None) -> int:
   ap.add_argument("--measured", default=None,
                   help="a visibility.json written before: reuse its measurements (seconds instead of minutes "
                        "of physics) and only compare the --results against it")
+  ap.add_argument("--title", default="", help="the figure's title (name the runs and the card)")
   a = ap.parse_args(argv)
   try:
     sizes = [int(s) for s in a.sizes.split(",") if s]
@@ -298,6 +333,8 @@ def main(argv=None) -> int:
   with open(os.path.join(a.out, "visibility.json"), "w") as f:
     json.dump(res, f, indent=1)
   table = report(res)
+  if runs:
+    figure(res, os.path.join(a.out, "blind_replay.png"), a.title)
   with open(os.path.join(a.out, "visibility.md"), "w") as f:
     f.write(table)
   print(table, end="")
