@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -36,6 +37,37 @@ import numpy as np
 PHASES = ("init", "grasp")
 
 
+def _focal(fovy_deg: float, size: int) -> float:
+  """Pixels per unit of x / depth in a square `size` image of vertical field of view `fovy_deg`."""
+  return (size / 2.0) / np.tan(np.deg2rad(fovy_deg) / 2.0)
+
+
+def _grid(num_tasks: int, inits: int):
+  """[T * inits] task ids and init ids, task-major: every (task, init) of the suite once."""
+  return (np.repeat(np.arange(num_tasks), inits).astype(np.int32),
+          np.tile(np.arange(inits), num_tasks).astype(np.int32))
+
+
+@functools.lru_cache(maxsize=4)
+def _expert_record(suite: str, inits: int, seed: int, mean_layout: bool):
+  """The scripted expert's recorded run over every (task, init), on the real tables or on the
+  layout's mean (every placed body without its init noise; stacked bodies keep their +-4 mm on
+  their support, `suite.layout_positions`): (env, traj as numpy). Cached: `measure`, `blind_replay`
+  and `quantized` share the runs instead of making them again (minutes of physics each on CPU)."""
+  import jax
+  from ddvla_jax.envs.expert import run_expert
+  from ddvla_jax.envs.suite import Env, make_env
+  # 1 px images: the recorded (blank) frames stay small.
+  if not mean_layout:
+    env = make_env(suite, image_size=1, render=False, seed=seed)
+  else:
+    env = Env(suite, image_size=1, render=False, seed=seed)  # its own instance: the cached env is left as it is
+    env.spec = dataclasses.replace(env.spec, tasks=[dataclasses.replace(t, noise=0.0) for t in env.spec.tasks])
+    env._build_inits()
+  _, traj = run_expert(env, *_grid(env.num_tasks, inits), record=True)
+  return env, jax.tree_util.tree_map(np.asarray, traj)
+
+
 def project(p_world: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float,
             size: int) -> np.ndarray:
   """[..., 3] world points -> [..., 2] pixel coordinates (u right, v down from the image centre)
@@ -43,7 +75,7 @@ def project(p_world: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_
   has the camera axes as columns). Points behind the camera give NaN."""
   rel = (np.asarray(p_world, np.float64) - cam_pos) @ np.asarray(cam_mat, np.float64)  # camera frame
   depth = -rel[..., 2]
-  f = (size / 2.0) / np.tan(np.deg2rad(fovy_deg) / 2.0)
+  f = _focal(fovy_deg, size)
   with np.errstate(divide="ignore", invalid="ignore"):
     uv = np.stack([f * rel[..., 0] / depth, -f * rel[..., 1] / depth], -1)
   return np.where((depth > 0)[..., None], uv, np.nan)
@@ -74,9 +106,7 @@ def measure(suite: str, body: str, sizes: Sequence[int], shift: float = 0.01,
   and the object's apparent width in px (its geom's bounding radius), over every (task, init)
   whose plan grasps `body`."""
   import mujoco
-  from ddvla_jax.envs.expert import run_expert
-  from ddvla_jax.envs.suite import make_env
-  env = make_env(suite, image_size=1, render=False, seed=seed)  # 1 px: the recorded (blank) frames stay small
+  env, traj = _expert_record(suite, inits, seed, False)
   m = env.mj_model
   bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
   if bid < 0:
@@ -84,11 +114,9 @@ def measure(suite: str, body: str, sizes: Sequence[int], shift: float = 0.01,
   gids = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == bid]
   radius = float(max(m.geom_rbound[g] for g in gids)) if gids else 0.0
   T = env.num_tasks
-  task_ids = np.repeat(np.arange(T), inits).astype(np.int32)
-  init_ids = np.tile(np.arange(inits), T).astype(np.int32)
-  _, traj = run_expert(env, task_ids, init_ids, record=True)
-  joints = np.asarray(traj["joint_state"])
-  steps = _grasp_steps(np.asarray(traj["actions"]), np.asarray(traj["done"]))
+  task_ids, init_ids = _grid(T, inits)
+  joints = traj["joint_state"]
+  steps = _grasp_steps(traj["actions"], traj["done"])
   if (steps < 0).any():
     raise RuntimeError(f"the expert never closed the gripper in {int((steps < 0).sum())} episodes")
   qpos0 = np.asarray(env._init_qpos)
@@ -109,7 +137,7 @@ def measure(suite: str, body: str, sizes: Sequence[int], shift: float = 0.01,
         depth = float(-((p - cp) @ cm)[2])
         for s in sizes:
           px = shift_pixels(p, cp, cm, float(m.cam_fovy[cid]), int(s), shift)
-          f = (s / 2.0) / np.tan(np.deg2rad(float(m.cam_fovy[cid])) / 2.0)
+          f = _focal(float(m.cam_fovy[cid]), int(s))
           rows.setdefault((c, phase, int(s)), []).append((px["x"], px["y"], 2 * radius * f / depth, depth))
   out = {"suite": suite, "body": body, "shift_m": shift, "inits_per_task": inits, "seed": seed,
          "tasks": T, "episodes": int(len(task_ids)), "grasp_step_mean": float(steps.mean()), "rows": []}
@@ -128,18 +156,13 @@ def blind_replay(suite: str, inits: int = 50, seed: int = 0, transform=None) -> 
   e.g. the tokenizer's round trip). Returns {"suite", "inits_per_task", "seed", "tasks": [{"task_id",
   "name", "success", "success_by_init" [inits] bool}], "success"}."""
   import jax.numpy as jnp
-  from ddvla_jax.envs.expert import run_expert
-  from ddvla_jax.envs.suite import Env, make_env
-  env = make_env(suite, image_size=1, render=False, seed=seed)  # 1 px: the recorded (blank) frames stay small
-  mean = Env(suite, image_size=1, render=False, seed=seed)  # its own instance: the cached env is left as it is
-  mean.spec = dataclasses.replace(mean.spec, tasks=[dataclasses.replace(t, noise=0.0) for t in mean.spec.tasks])
-  mean._build_inits()  # stacked bodies keep their +-4 mm on their support (suite.layout_positions)
+  from ddvla_jax.envs.suite import make_env
+  env = make_env(suite, image_size=1, render=False, seed=seed)
+  _, traj = _expert_record(suite, inits, seed, True)
   T = env.num_tasks
-  task_ids = np.repeat(np.arange(T), inits).astype(np.int32)
-  init_ids = np.tile(np.arange(inits), T).astype(np.int32)
-  _, traj = run_expert(mean, task_ids, init_ids, record=True)
-  actions = np.array(traj["actions"])                         # [S, B, 7]
-  done = np.asarray(traj["done"])                              # [S, B]: padding after the episode
+  task_ids, init_ids = _grid(T, inits)
+  actions = np.array(traj["actions"])                         # [S, B, 7], a copy: edited below
+  done = traj["done"]                                          # [S, B]: padding after the episode
   last = np.maximum((~done).sum(0) - 1, 0)                     # [B] the episode's last step
   hold = np.zeros_like(actions[0])
   hold[:, 6] = actions[last, np.arange(len(last)), 6]          # still, the last gripper command kept
@@ -163,17 +186,12 @@ def quantized(suite: str, inits: int = 50, seed: int = 0, num_bins: int = 256) -
   q01 / q99 of the expert's own actions: values outside are clipped), and of the blind replay
   with its actions so quantized. Returns {"closed_loop": success, "blind": success,
   "per_task": [[closed, blind] per task], "num_bins", "bounds": [low, high]}."""
-  import jax.numpy as jnp
-  from ddvla_jax.envs.expert import Expert, run_expert
-  from ddvla_jax.envs.suite import make_env
+  from ddvla_jax.envs.expert import Expert
   from ddvla_jax.tokenizer import ActionTokenizer
-  env = make_env(suite, image_size=1, render=False, seed=seed)
+  env, traj = _expert_record(suite, inits, seed, False)
   T = env.num_tasks
-  task_ids = np.repeat(np.arange(T), inits).astype(np.int32)
-  init_ids = np.tile(np.arange(inits), T).astype(np.int32)
-  _, traj = run_expert(env, task_ids, init_ids, record=True)
-  valid = ~np.asarray(traj["done"])
-  tok = ActionTokenizer.fit(np.asarray(traj["actions"])[valid], num_bins=num_bins)
+  task_ids, init_ids = _grid(T, inits)
+  tok = ActionTokenizer.fit(traj["actions"][~traj["done"]], num_bins=num_bins)
   roundtrip = lambda a: tok.decode(tok.encode(a))
   expert = Expert(env)
   state = env.reset(None, task_ids, init_ids)
