@@ -41,8 +41,8 @@ def _fake_episodes(calls):
   (its float reductions are not bitwise reproducible, so the trajectories drift)."""
   import numpy as np
 
-  def gen(suite, episodes_per_task, rng_seed, image_size, progress=False):
-    calls.append(suite)
+  def gen(suite, episodes_per_task, rng_seed, image_size, progress=False, action_noise=0.0):
+    calls.append(suite if not action_noise else (suite, action_noise))
     rng = np.random.default_rng(len(calls))
     return [{"image": rng.integers(0, 255, (3, 4, 4, 3), np.uint8),
              "wrist_image": rng.integers(0, 255, (3, 4, 4, 3), np.uint8),
@@ -77,6 +77,76 @@ def test_in_memory_demos_are_generated_once_and_reused(tmp_path, monkeypatch):
   marker.unlink()
   train_lib.resolve_data(cfg)
   assert len(calls) == 2
+
+
+def test_noisy_demos_are_asked_for_and_cached_apart_from_the_clean_ones(tmp_path, monkeypatch):
+  """data.action_noise reaches the generator, and its demos get their own cache: a run with
+  DART demos must never read (or be read as) the clean set of the same suite and seed."""
+  sys.path.insert(0, str(REPO))
+  from configs import mjx
+  from ddvla_jax import train as train_lib
+  from ddvla_jax.envs import generate
+  calls = []
+  monkeypatch.setattr(generate, "generate_episodes", _fake_episodes(calls))
+  cfg = mjx.get_config("tiny")
+  cfg.data.suite, cfg.data.in_memory, cfg.data.cache_dir = "goal", True, str(tmp_path / "demos")
+  train_lib.resolve_data(cfg)
+  cfg.data.action_noise = 0.2
+  train_lib.resolve_data(cfg)
+  train_lib.resolve_data(cfg)
+  assert calls == ["goal", ("goal", 0.2)]
+  assert sorted(p.name for p in (tmp_path / "demos").iterdir() if p.is_dir()) == [
+      "goal_ep2_px64_s1_an0.2_npz", "goal_ep2_px64_s1_npz"]
+  cfg.data.action_noise = 1.5
+  with pytest.raises(train_lib.TrainingError, match=r"data.action_noise=1.5: .* must be in \[0, 1\]"):
+    train_lib.resolve_data(cfg)
+
+
+def test_expert_noise_moves_the_executed_actions_and_leaves_the_recorded_labels_clean():
+  """DART: the env steps with the expert's action plus noise on the six arm dims (the gripper
+  untouched), while the recorded `actions` are the expert's own; noise 0 executes them exactly.
+  A stand-in env whose qpos integrates the executed actions shows both."""
+  import jax
+  import jax.numpy as jnp
+  from types import SimpleNamespace
+  from ddvla_jax.envs import expert as expert_lib
+  B, T = 64, 50
+
+  @jax.tree_util.register_dataclass
+  @__import__("dataclasses").dataclass
+  class State:
+    qpos: jax.Array
+    done: jax.Array
+    success: jax.Array
+
+    @property
+    def data(self):
+      return SimpleNamespace(qpos=self.qpos)
+
+    @property
+    def obs(self):
+      return {"images": jnp.zeros((B, 1, 1, 1, 3), jnp.uint8), "proprio": self.qpos[:, :8]}
+
+  env = SimpleNamespace(reset=lambda key, t, i: State(jnp.zeros((B, 8)), jnp.zeros(B, bool), jnp.zeros(B, bool)),
+                        step=lambda s, a: State(s.qpos.at[:, :7].add(a), s.done, s.success),
+                        ridx=SimpleNamespace(arm_qadr=jnp.arange(7)))
+  label = jnp.asarray([0.1, -0.2, 0.3, 0.0, 0.05, -0.05, 1.0], jnp.float32)
+  expert = SimpleNamespace(tables=None, init=lambda s: None,
+                           _act=lambda s, es, tab: (jnp.broadcast_to(label, (B, 7)), es))
+  tids, iids = np.zeros(B, np.int32), np.arange(B, dtype=np.int32)
+  final, traj = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert,
+                                      action_noise=0.2, noise_seed=5)
+  np.testing.assert_array_equal(np.asarray(traj["actions"]), np.broadcast_to(label, (T, B, 7)))
+  executed = np.diff(np.concatenate([np.asarray(traj["joint_state"]), np.asarray(final.qpos[None, :, :7])]), axis=0)
+  noise = executed - np.asarray(label)                                                        # [T, B, 7]
+  np.testing.assert_allclose(noise[..., 6], 0.0, atol=1e-6)
+  assert 0.18 < noise[..., :6].std() < 0.22 and abs(noise[..., :6].mean()) < 0.02
+  assert np.abs(np.corrcoef(noise[1:, :, 0].ravel(), noise[:-1, :, 0].ravel())[0, 1]) < 0.1  # fresh each step
+  final0, traj0 = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert, action_noise=0.0)
+  np.testing.assert_allclose(np.asarray(final0.qpos[:, :7]), np.broadcast_to(label * T, (B, 7)), rtol=1e-5)
+  again, _ = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert,
+                                   action_noise=0.2, noise_seed=5)
+  np.testing.assert_array_equal(np.asarray(again.qpos), np.asarray(final.qpos))  # the seed fixes the noise
 
 
 def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch):
@@ -225,7 +295,7 @@ def test_expert_progress_ticks_once_each_segment_has_run(monkeypatch):
   from types import SimpleNamespace
   from ddvla_jax.envs import expert as expert_lib
   events = []
-  init_fn = lambda task_ids, init_ids: (jnp.zeros(2),)
+  init_fn = lambda task_ids, init_ids, noise: (jnp.zeros(2),)
   seg_fn = lambda carry, tables, seg: (carry, {"x": jnp.zeros((seg, 2))})
   monkeypatch.setattr(expert_lib, "_rollout_fns", lambda env, expert, max_steps: (init_fn, seg_fn, None))
   ready = jax.block_until_ready

@@ -98,8 +98,15 @@ class Expert:
     return a, ExpertState(phase=phase, t_in=t_in)
 
 
-def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=None, progress=None):
+def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=None, progress=None,
+               action_noise: float = 0.0, noise_seed: int = 0):
   """Runs the expert on a batch.
+
+  action_noise: std of Gaussian noise added to the executed arm action (the 6 position and
+  rotation dims, in action units; the gripper is left alone), i.i.d. per step and env, drawn
+  from `noise_seed`. The recorded `actions` stay the expert's clean actions, so demos show it
+  correcting states its own plan would never visit (DART, Laskey et al. 2017): a policy that
+  drifts off the expert's path has seen the way back. 0 leaves the rollout exactly as before.
 
   Returns (final EnvState, trajectory dict or None). With record=True the
   trajectory holds images [T, B, V, H, W, 3], proprio [T, B, 8] (the obs the
@@ -116,12 +123,13 @@ def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=Non
     max_steps = int(np.max(env.max_steps(np.asarray(task_ids))))
   max_steps = int(max_steps)
   init_fn, seg_fn, run_fn = _rollout_fns(env, expert, max_steps)
+  noise = (jnp.float32(action_noise), jax.random.PRNGKey(noise_seed))  # traced: any level, one program
   if not record:
-    return run_fn(task_ids, init_ids, expert.tables)
+    return run_fn(task_ids, init_ids, expert.tables, noise)
   # The largest segment <= 25 steps that divides the limit: every segment is the
   # same compiled scan and the episode ends exactly at max_steps.
   seg = next(d for d in range(min(25, max_steps), 0, -1) if max_steps % d == 0)
-  carry = init_fn(task_ids, init_ids)
+  carry = init_fn(task_ids, init_ids, noise)
   parts = []
   for i in range(max_steps // seg):
     carry, out = seg_fn(carry, expert.tables, seg)
@@ -145,36 +153,38 @@ def _rollout_fns(env, expert, max_steps):
     return _FN_CACHE[key]
 
   def body(tables, carry, record):
-    state, es = carry
+    state, es, (std, key) = carry
     a, es = expert._act(state, es, tables)
-    new = env.step(state, a)
+    key, sub = jax.random.split(key)
+    arm = std * jax.random.normal(sub, a[:, :6].shape, a.dtype)                    # [B, 6]
+    new = env.step(state, a.at[:, :6].add(arm))  # executed: noisy; recorded below: the clean label
     out = None
     if record:
       out = dict(images=state.obs["images"], proprio=state.obs["proprio"], actions=a,
                  done=state.done, joint_state=state.data.qpos[:, env.ridx.arm_qadr])
-    return (new, es), out
+    return (new, es, (std, key)), out
 
   @jax.jit
-  def init_fn(task_ids, init_ids):
+  def init_fn(task_ids, init_ids, noise):
     state = env.reset(jax.random.PRNGKey(0), task_ids, init_ids)
-    return state, expert.init(state)
+    return state, expert.init(state), noise
 
   @functools.partial(jax.jit, static_argnums=2)
   def seg_fn(carry, tables, n):
     return jax.lax.scan(lambda c, _: body(tables, c, True), carry, None, length=n)
 
   @jax.jit
-  def run_fn(task_ids, init_ids, tables):  # stop as soon as every episode is done
-    state, es = init_fn(task_ids, init_ids)
+  def run_fn(task_ids, init_ids, tables, noise):  # stop as soon as every episode is done
+    carry = init_fn(task_ids, init_ids, noise)
 
     def cond(c):
-      return (c[2] < max_steps) & ~jnp.all(c[0].done)
+      return (c[1] < max_steps) & ~jnp.all(c[0][0].done)
 
     def wbody(c):
-      (state, es), _ = body(tables, (c[0], c[1]), False)
-      return state, es, c[2] + 1
+      carry, _ = body(tables, c[0], False)
+      return carry, c[1] + 1
 
-    state, es, _ = jax.lax.while_loop(cond, wbody, (state, es, jnp.int32(0)))
+    (state, _, _), _ = jax.lax.while_loop(cond, wbody, (carry, jnp.int32(0)))
     return state, None
 
   _FN_CACHE[key] = (init_fn, seg_fn, run_fn)

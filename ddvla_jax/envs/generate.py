@@ -28,12 +28,14 @@ def suite_names(spec: str) -> tuple:
   return names
 
 
-def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progress=None):
+def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progress=None, action_noise=0.0,
+                       noise_seed=0):
   import jax
   from ddvla_jax.envs import expert as expert_lib
   tids = np.full((len(init_ids),), task_id, np.int32)
   state, traj = expert_lib.run_expert(env, tids, np.asarray(init_ids, np.int32), record=True,
-                                      expert=expert, progress=progress)
+                                      expert=expert, progress=progress, action_noise=action_noise,
+                                      noise_seed=noise_seed)
   traj = jax.device_get(traj)
   success = np.asarray(state.success)
   steps = np.asarray(state.steps)
@@ -58,21 +60,27 @@ def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progre
 
 
 def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation=None, progress=True,
-                   stats=None):
+                   stats=None, action_noise=0.0):
   if episodes_per_task <= 0:
     raise ValueError(f"episodes_per_task must be positive, got {episodes_per_task}")
+  if not 0.0 <= action_noise <= 1.0:
+    raise ValueError(f"action_noise={action_noise}: the std of the executed-action noise must be in [0, 1] "
+                     f"(action units; 1 is the full action range)")
   for name in suite_names(suite):
-    yield from _iter_suite_episodes(name, episodes_per_task, rng_seed, image_size, perturbation, progress, stats)
+    yield from _iter_suite_episodes(name, episodes_per_task, rng_seed, image_size, perturbation, progress, stats,
+                                    action_noise)
 
 
 SEED_STRIDE = 7919   # init seed of the k-th table of 50 inits beyond the first: rng_seed + SEED_STRIDE * k
 MAX_BATCH = 200      # inits per expert batch (a 128 px batch records ~30 MB of frames per episode)
 
 
-def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress, stats):
+def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress, stats,
+                         action_noise=0.0):
   """Per task, inits 0..E-1 of the stacked tables of seeds rng_seed + SEED_STRIDE * k (k < ceil(E / 50),
   one env, so one compiled expert rollout and batches of up to MAX_BATCH inits), then, for inits
-  the expert failed, the tables of further seeds until E demos are kept."""
+  the expert failed, the tables of further seeds until E demos are kept. With action_noise > 0 the
+  executed actions are noised (`expert.run_expert`), a noise stream per (task, table, first init)."""
   import jax
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import suite as suite_lib
@@ -119,7 +127,8 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
       if bar is not None:
         base, span = bar.n, len(ids) / episodes_per_task / limit  # this batch's share of the task
         tick = lambda steps, base=base, span=span: bar.update(min(base + steps * span, t + 1) - bar.n)
-      eps, succ = _episodes_for_task(e, ex, t, ids, progress=tick)
+      noise_seed = (rng_seed * 1_000_003 + t * 10_007 + k * 101 + int(ids[0])) % (2 ** 31)
+      eps, succ = _episodes_for_task(e, ex, t, ids, progress=tick, action_noise=action_noise, noise_seed=noise_seed)
       if stats is not None:
         stats.setdefault(env.task_names[t], []).extend(succ.tolist())
       for ep in eps[:episodes_per_task - done]:
@@ -135,10 +144,12 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
 
 
 def generate_episodes(suite: str, episodes_per_task: int, rng_seed: int = 1, image_size: int = 128,
-                      perturbation: str | None = None, progress: bool = False) -> list:
+                      perturbation: str | None = None, progress: bool = False, action_noise: float = 0.0) -> list:
   """In-memory demos: list of {"image", "wrist_image": [T, H, W, 3] uint8, "state": [T, 8],
-  "action": [T, 7] float32, "language_instruction": str}, successful episodes only."""
-  return list(_iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress))
+  "action": [T, 7] float32, "language_instruction": str}, successful episodes only.
+  action_noise: DART noise on the executed actions, the recorded ones clean (`expert.run_expert`)."""
+  return list(_iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress,
+                             action_noise=action_noise))
 
 
 def cached_episodes(cache_dir: str, make) -> list:
@@ -199,11 +210,15 @@ def main(argv=None):
                  help="init-state seed (0 is the evaluation benchmark; demos default to 1)")
   p.add_argument("--video", action="store_true", help="also write one gif per task to OUT/videos")
   p.add_argument("--name", default=None, help="dataset name (default mjx_<suite>)")
+  p.add_argument("--action-noise", type=float, default=0.0,
+                 help="std of Gaussian noise on the executed arm actions, the recorded labels clean (DART)")
   args = p.parse_args(argv)
   try:
     suite_names(args.suite)
   except ValueError as e:
     p.error(str(e))
+  if not 0.0 <= args.action_noise <= 1.0:
+    p.error(f"--action-noise={args.action_noise}: must be in [0, 1] (action units)")
   from ddvla_jax.data import rlds
   from ddvla_jax.envs import video
   os.makedirs(args.out, exist_ok=True)
@@ -212,7 +227,7 @@ def main(argv=None):
 
   def episodes():
     for ep in _iter_episodes(args.suite, args.episodes_per_task, args.seed, args.image_size,
-                             args.perturbation):
+                             args.perturbation, action_noise=args.action_noise):
       if args.video and ep["language_instruction"] not in seen:
         seen.add(ep["language_instruction"])
         os.makedirs(vid_dir, exist_ok=True)
