@@ -303,3 +303,18 @@ def test_expert_progress_ticks_once_each_segment_has_run(monkeypatch):
   expert_lib.run_expert(None, [0, 0], [0, 1], max_steps=50, record=True, expert=SimpleNamespace(tables=None),
                         progress=events.append)
   assert events == ["ready", 25, "ready", 50]
+
+
+def test_expert_eval_refuses_a_bad_noise_and_a_results_file_of_another_noise(tmp_path, capsys):
+  """`expert_eval --action-noise` names a level outside [0, 1], and never merges its rows into a
+  results file measured at another noise level (the table would mix two experiments)."""
+  import json
+  from ddvla_jax.envs import expert_eval
+  with pytest.raises(SystemExit):
+    expert_eval.main(["--suites=spatial", "--action-noise=1.5"])
+  assert "--action-noise=1.5: must be in [0, 1]" in capsys.readouterr().err
+  out = tmp_path / "clean.json"
+  out.write_text(json.dumps({"device": "cpu", "results": {"spatial": {}}}))
+  with pytest.raises(SystemExit):
+    expert_eval.main(["--suites=spatial", "--action-noise=0.1", f"--out={out}"])
+  assert "holds results at action noise 0.0, not 0.1" in capsys.readouterr().err

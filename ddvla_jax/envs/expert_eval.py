@@ -3,7 +3,9 @@
   python -m ddvla_jax.envs.expert_eval --suites=spatial,object,goal,long --out=docs/expert_success.json
 
 All (task, init) episodes of a suite run batched (no rendering). Writes JSON and prints
-a markdown table; `--markdown FILE` writes the table too.
+a markdown table. `--action-noise=S` adds Gaussian noise of std S to the executed arm actions
+(`expert.run_expert`): how precisely a task must be executed, i.e. how far a policy may stray
+from the expert's actions before it fails (docs/expert_success.md).
 """
 from __future__ import annotations
 
@@ -18,12 +20,16 @@ from ddvla_jax.hardware import device_name
 
 
 def evaluate(suite: str, perturbation: str | None = None, inits: int = 50, tasks=None,
-             batch: int | None = None, first_init: int = 0) -> dict:
+             batch: int | None = None, first_init: int = 0, action_noise: float = 0.0,
+             noise_seed: int = 0) -> dict:
   """Expert success per task over init states first_init..first_init+inits-1.
 
   All (task, init) episodes of the suite run in batches of `batch` (default:
-  everything at once), one `run_expert` call per batch.
+  everything at once), one `run_expert` call per batch (batch k draws its noise from
+  noise_seed + k).
   """
+  if not 0.0 <= action_noise <= 1.0:
+    raise ValueError(f"action_noise={action_noise}: must be in [0, 1] (action units)")
   import jax
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import suite as suite_lib
@@ -40,7 +46,8 @@ def evaluate(suite: str, perturbation: str | None = None, inits: int = 50, tasks
     t, i = tids[sl], iids[sl]
     pad = batch - len(t)  # keep one compiled shape
     state, _ = expert_lib.run_expert(env, np.pad(t, (0, pad), mode="edge"),
-                                     np.pad(i, (0, pad), mode="edge"), expert=ex)
+                                     np.pad(i, (0, pad), mode="edge"), expert=ex, action_noise=action_noise,
+                                     noise_seed=noise_seed + lo // batch)
     n = len(t)
     succ[sl] = np.asarray(jax.device_get(state.success))[:n]
     steps[sl] = np.asarray(state.steps)[:n]
@@ -76,24 +83,33 @@ def main(argv=None):
   p.add_argument("--first-init", type=int, default=0)
   p.add_argument("--tasks", default=None, help="comma-separated task ids (default all)")
   p.add_argument("--batch", type=int, default=None, help="episodes per batch (default all)")
-  p.add_argument("--out", default=None, help="JSON file (merged with an existing one)")
+  p.add_argument("--action-noise", type=float, default=0.0,
+                 help="std of Gaussian noise on the executed arm actions (action units, [0, 1])")
+  p.add_argument("--noise-seed", type=int, default=0)
+  p.add_argument("--out", default=None, help="JSON file (merged with an existing one of the same noise)")
   p.add_argument("--cache-dir", default=None, help="jax persistent compilation cache")
   args = p.parse_args(argv)
+  if not 0.0 <= args.action_noise <= 1.0:
+    p.error(f"--action-noise={args.action_noise}: must be in [0, 1] (action units)")
   import jax
   if args.cache_dir:
     jax.config.update("jax_compilation_cache_dir", args.cache_dir)
   results = {}
   if args.out and os.path.exists(args.out):
     with open(args.out) as f:
-      results = json.load(f).get("results", {})
+      prev = json.load(f)
+    if float(prev.get("action_noise", 0.0)) != args.action_noise:
+      p.error(f"{args.out} holds results at action noise {prev.get('action_noise', 0.0)}, not "
+              f"{args.action_noise}: name another --out")
+    results = prev.get("results", {})
   tasks = None if args.tasks is None else [int(x) for x in args.tasks.split(",")]
   for s in args.suites.split(","):
     results.setdefault(s, {}).update(evaluate(s, args.perturbation, args.inits, tasks, args.batch,
-                                               args.first_init))
+                                               args.first_init, args.action_noise, args.noise_seed))
     if args.out:
       with open(args.out, "w") as f:
         json.dump(dict(device=f"{device_name()}, jax {jax.__version__}", perturbation=args.perturbation,
-                       results=results), f, indent=1)
+                       action_noise=args.action_noise, noise_seed=args.noise_seed, results=results), f, indent=1)
   print(markdown(results))
 
 
