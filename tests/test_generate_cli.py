@@ -95,8 +95,9 @@ def test_noisy_demos_are_asked_for_and_cached_apart_from_the_clean_ones(tmp_path
   train_lib.resolve_data(cfg)
   train_lib.resolve_data(cfg)
   assert calls == ["goal", ("goal", 0.2)]
+  px = cfg.data.render_size
   assert sorted(p.name for p in (tmp_path / "demos").iterdir() if p.is_dir()) == [
-      "goal_ep2_px64_s1_an0.2_npz", "goal_ep2_px64_s1_npz"]
+      f"goal_ep2_px{px}_s1_an0.2_npz", f"goal_ep2_px{px}_s1_npz"]
   cfg.data.action_noise = 1.5
   with pytest.raises(train_lib.TrainingError, match=r"data.action_noise=1.5: .* must be in \[0, 1\]"):
     train_lib.resolve_data(cfg)
@@ -172,7 +173,7 @@ def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch
   monkeypatch.setattr(suite_lib, "make_env", lambda s, p, image_size, seed: made.append(seed) or FakeEnv(seed))
   monkeypatch.setattr(expert_lib, "Expert", lambda env: experts.append(env.seed) or ("expert", env.seed))
 
-  def episodes(env, expert, task_id, init_ids, progress=None):
+  def episodes(env, expert, task_id, init_ids, progress=None, action_noise=0.0, noise_seed=0):
     assert expert == ("expert", env.seed)  # each env is run with its own expert
     batches.append((task_id, env.seed, len(init_ids)))
     ok = np.array([not (isinstance(env.seed, tuple) and i % 7 == 0) for i in init_ids])  # stacked: 18 of 120 fail
