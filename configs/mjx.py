@@ -23,7 +23,8 @@ def get_config(arg: str = "small"):
   c.data.cache_dir = ""              # default ~/.cache/ddvla_jax/mjx_demos
   c.data.in_memory = False           # demos kept in host memory instead of an RLDS cache
   c.data.demo_seed = 1               # demo init states (seed 0 = the evaluation tables)
-  c.data.action_noise = 0.0          # DART: std of noise on the expert's executed arm actions (labels clean)
+  c.data.action_noise = 0.0          # DART: std of noise on the expert's executed arm actions (labels clean);
+                                     # i.i.d. noise measured to ruin a chunked token policy (docs/mjx_envs.md)
   if c.model.preset == "tiny":
     c.data.episodes_per_task = 2
   return c
