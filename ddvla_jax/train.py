@@ -88,10 +88,18 @@ def _mjx_dataset_name(cfg) -> str:
   return "ddvla_mjx_" + cfg.data.suite.replace(",", "_")
 
 
+def _action_noise(cfg) -> float:
+  """data.action_noise (default 0: clean demos), refused outside [0, 1] before any demo is made."""
+  noise = float(cfg.data.get("action_noise", 0.0))
+  if not 0.0 <= noise <= 1.0:
+    raise TrainingError(f"data.action_noise={noise}: the std of the demos' executed-action noise must be in [0, 1]")
+  return noise
+
+
 def _mjx_demo_dir(cfg, demo_seed: int) -> str:
   root = cfg.data.cache_dir or os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")),
                                             "ddvla_jax", "mjx_demos")
-  noise = float(cfg.data.get("action_noise", 0.0))
+  noise = _action_noise(cfg)
   return os.path.join(root, f"{cfg.data.suite.replace(',', '_')}_ep{cfg.data.episodes_per_task}_px{cfg.data.render_size}"
                             f"_s{demo_seed}" + (f"_an{noise:g}" if noise else ""))
 
@@ -117,9 +125,7 @@ def resolve_data(cfg):
   except ValueError as e:
     raise TrainingError(f"data.suite={cfg.data.suite!r}: {e}") from e
   demo_seed = _demo_seed(cfg)
-  noise = float(cfg.data.get("action_noise", 0.0))
-  if not 0.0 <= noise <= 1.0:
-    raise TrainingError(f"data.action_noise={noise}: the std of the demos' executed-action noise must be in [0, 1]")
+  noise = _action_noise(cfg)
   gen = lambda: generate.generate_episodes(cfg.data.suite, cfg.data.episodes_per_task, demo_seed,
                                            cfg.data.render_size, progress=jax.process_index() == 0,
                                            action_noise=noise)

@@ -143,7 +143,7 @@ def test_expert_noise_moves_the_executed_actions_and_leaves_the_recorded_labels_
   np.testing.assert_allclose(noise[..., 6], 0.0, atol=1e-6)
   assert 0.18 < noise[..., :6].std() < 0.22 and abs(noise[..., :6].mean()) < 0.02
   assert np.abs(np.corrcoef(noise[1:, :, 0].ravel(), noise[:-1, :, 0].ravel())[0, 1]) < 0.1  # fresh each step
-  final0, traj0 = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert, action_noise=0.0)
+  final0, _ = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert, action_noise=0.0)
   np.testing.assert_allclose(np.asarray(final0.qpos[:, :7]), np.broadcast_to(label * T, (B, 7)), rtol=1e-5)
   again, _ = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert,
                                    action_noise=0.2, noise_seed=5)

@@ -98,6 +98,13 @@ class Expert:
     return a, ExpertState(phase=phase, t_in=t_in)
 
 
+def check_action_noise(value: float, name: str = "action_noise") -> float:
+  """`value` as a float, or ValueError naming `name` (a flag or key) when it is not a noise std in [0, 1]."""
+  if not 0.0 <= float(value) <= 1.0:
+    raise ValueError(f"{name}={value}: must be in [0, 1] (action units)")
+  return float(value)
+
+
 def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=None, progress=None,
                action_noise: float = 0.0, noise_seed: int = 0):
   """Runs the expert on a batch.
@@ -123,7 +130,7 @@ def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=Non
     max_steps = int(np.max(env.max_steps(np.asarray(task_ids))))
   max_steps = int(max_steps)
   init_fn, seg_fn, run_fn = _rollout_fns(env, expert, max_steps)
-  noise = (jnp.float32(action_noise), jax.random.PRNGKey(noise_seed))  # traced: any level, one program
+  noise = (jnp.float32(check_action_noise(action_noise)), jax.random.PRNGKey(noise_seed))  # traced: any level, one program
   if not record:
     return run_fn(task_ids, init_ids, expert.tables, noise)
   # The largest segment <= 25 steps that divides the limit: every segment is the

@@ -28,8 +28,6 @@ def evaluate(suite: str, perturbation: str | None = None, inits: int = 50, tasks
   everything at once), one `run_expert` call per batch (batch k draws its noise from
   noise_seed + k).
   """
-  if not 0.0 <= action_noise <= 1.0:
-    raise ValueError(f"action_noise={action_noise}: must be in [0, 1] (action units)")
   import jax
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import suite as suite_lib
@@ -89,8 +87,11 @@ def main(argv=None):
   p.add_argument("--out", default=None, help="JSON file (merged with an existing one of the same noise)")
   p.add_argument("--cache-dir", default=None, help="jax persistent compilation cache")
   args = p.parse_args(argv)
-  if not 0.0 <= args.action_noise <= 1.0:
-    p.error(f"--action-noise={args.action_noise}: must be in [0, 1] (action units)")
+  from ddvla_jax.envs.expert import check_action_noise
+  try:
+    check_action_noise(args.action_noise, "--action-noise")
+  except ValueError as e:
+    p.error(str(e))
   import jax
   if args.cache_dir:
     jax.config.update("jax_compilation_cache_dir", args.cache_dir)

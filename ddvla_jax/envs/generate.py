@@ -63,9 +63,8 @@ def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation=
                    stats=None, action_noise=0.0):
   if episodes_per_task <= 0:
     raise ValueError(f"episodes_per_task must be positive, got {episodes_per_task}")
-  if not 0.0 <= action_noise <= 1.0:
-    raise ValueError(f"action_noise={action_noise}: the std of the executed-action noise must be in [0, 1] "
-                     f"(action units; 1 is the full action range)")
+  from ddvla_jax.envs.expert import check_action_noise
+  check_action_noise(action_noise)  # before the first compile (run_expert checks it too)
   for name in suite_names(suite):
     yield from _iter_suite_episodes(name, episodes_per_task, rng_seed, image_size, perturbation, progress, stats,
                                     action_noise)
@@ -217,8 +216,11 @@ def main(argv=None):
     suite_names(args.suite)
   except ValueError as e:
     p.error(str(e))
-  if not 0.0 <= args.action_noise <= 1.0:
-    p.error(f"--action-noise={args.action_noise}: must be in [0, 1] (action units)")
+  from ddvla_jax.envs.expert import check_action_noise
+  try:
+    check_action_noise(args.action_noise, "--action-noise")
+  except ValueError as e:
+    p.error(str(e))
   from ddvla_jax.data import rlds
   from ddvla_jax.envs import video
   os.makedirs(args.out, exist_ok=True)
