@@ -25,6 +25,8 @@ def get_config(arg: str = "small"):
   c.data.demo_seed = 1               # demo init states (seed 0 = the evaluation tables)
   c.data.action_noise = 0.0          # DART: std of noise on the expert's executed arm actions (labels clean);
                                      # i.i.d. noise measured to ruin a chunked token policy (docs/mjx_envs.md)
+  c.data.noise_burst = 0             # 0: that noise at every step; L > 0: pushes of L steps, the labels a push
+                                     # makes unforeseeable dropped from the loss (needs data.in_memory=True)
   if c.model.preset == "tiny":
     c.data.episodes_per_task = 2
   return c

@@ -96,12 +96,21 @@ def _action_noise(cfg) -> float:
   return noise
 
 
+def _noise_burst(cfg) -> int:
+  """data.noise_burst (default 0: noise at every step), refused unless a whole number in [0, 100]."""
+  from ddvla_jax.envs.expert import check_noise_burst
+  try:
+    return check_noise_burst(cfg.data.get("noise_burst", 0), "data.noise_burst")
+  except ValueError as e:
+    raise TrainingError(str(e)) from e
+
+
 def _mjx_demo_dir(cfg, demo_seed: int) -> str:
   root = cfg.data.cache_dir or os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")),
                                             "ddvla_jax", "mjx_demos")
-  noise = _action_noise(cfg)
+  noise, burst = _action_noise(cfg), _noise_burst(cfg)
   return os.path.join(root, f"{cfg.data.suite.replace(',', '_')}_ep{cfg.data.episodes_per_task}_px{cfg.data.render_size}"
-                            f"_s{demo_seed}" + (f"_an{noise:g}" if noise else ""))
+                            f"_s{demo_seed}" + (f"_an{noise:g}" if noise else "") + (f"_b{burst}" if noise and burst else ""))
 
 
 def resolve_data(cfg):
@@ -125,10 +134,13 @@ def resolve_data(cfg):
   except ValueError as e:
     raise TrainingError(f"data.suite={cfg.data.suite!r}: {e}") from e
   demo_seed = _demo_seed(cfg)
-  noise = _action_noise(cfg)
+  noise, burst = _action_noise(cfg), _noise_burst(cfg)
+  if noise and burst and not cfg.data.get("in_memory", False):
+    raise TrainingError("data.noise_burst needs data.in_memory=True: the loss masks labels past a push by the "
+                        "demos' per-step noise flags, which the RLDS layout has no field for")
   gen = lambda: generate.generate_episodes(cfg.data.suite, cfg.data.episodes_per_task, demo_seed,
                                            cfg.data.render_size, progress=jax.process_index() == 0,
-                                           action_noise=noise)
+                                           action_noise=noise, noise_burst=burst)
   out = _mjx_demo_dir(cfg, demo_seed)
   if cfg.data.get("in_memory", False):
     # Raw arrays on disk (no TFDS needed), so a resume reads the demos its first start made.
@@ -307,7 +319,8 @@ def _device_batch(batch: Dict[str, np.ndarray], prompt_ids, prompt_valid, num_vi
   images = batch["images"][:, :num_views]
   return {"images": images, "view_valid": np.ones((b, images.shape[1]), bool), "proprio": batch["proprio"],
           "prompt_ids": prompt_ids[idx], "prompt_valid": prompt_valid[idx], "actions": batch["actions"],
-          "action_pad_mask": batch["action_pad_mask"], **codec.host_targets(batch["actions"])}
+          "action_pad_mask": batch["action_pad_mask"], "action_label_mask": batch["action_label_mask"],
+          **codec.host_targets(batch["actions"])}
 
 
 # --------------------------------------------------------------------- train

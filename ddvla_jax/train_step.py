@@ -296,16 +296,27 @@ ApplyFn = Callable[..., jax.Array]
 
 
 def _step_weights(batch, cfg: ObjectiveConfig):
-  """`[B, H]` float weights of the chunk steps (0 past an episode's end), or None for all."""
-  if cfg.loss_on_padded_actions or "action_pad_mask" not in batch:
-    return None
-  return batch["action_pad_mask"].astype(jnp.float32)
+  """`[B, H]` float weights of the chunk steps, or None for all: 0 past an episode's end (unless
+  `loss_on_padded_actions`) and where `action_label_mask` is False (a label after injected noise)."""
+  w = None
+  if not cfg.loss_on_padded_actions and "action_pad_mask" in batch:
+    w = batch["action_pad_mask"].astype(jnp.float32)
+  if "action_label_mask" in batch:
+    label = batch["action_label_mask"].astype(jnp.float32)
+    w = label if w is None else w * label
+  return w
 
 
 def token_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveConfig):
   """Cross-entropy of the token heads (diffusion, parallel, ar, fast)."""
   tokens, weights = tokenizer.targets(batch, _step_weights(batch, cfg))
   inputs, loss_mask = make_action_inputs(cfg, tokens, rng, tokenizer.mask_id)
+  if "action_label_mask" in batch and decoder_for_objective(cfg.objective) == "diffusion" \
+      and tokens.shape[1] == batch["action_label_mask"].shape[1] * tokenizer.action_dim:
+    # A label after injected noise is no context either: kept masked, as at inference before it is decoded.
+    # (Labels are valid on a prefix of the chunk, so AR teacher forcing never sees an invalid one.)
+    keep = jnp.repeat(batch["action_label_mask"], tokenizer.action_dim, axis=1)
+    inputs = jnp.where(keep, inputs, tokenizer.mask_id)
   logits = apply_fn(params, batch, inputs)
   loss, acc = masked_cross_entropy(logits, tokens, loss_mask, weights)
   total = loss

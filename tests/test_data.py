@@ -330,6 +330,34 @@ def test_noop_filter_follows_openvla_rule():
   np.testing.assert_array_equal(ds._steps[0], [1, 3, 6])
 
 
+def test_labels_after_a_noised_executed_step_are_masked_out_of_the_window():
+  """DART pushes (`action_noised`): chunk position j at step t is a valid label only when no
+  executed step in t..t+j-1 was noised; a noised step the no-op filter drops still counts."""
+  rng = np.random.default_rng(0)
+  t = 10
+  acts = rng.uniform(0.2, 0.5, (t, 7)).astype(np.float32)
+  noised = np.zeros(t, bool)
+  noised[[3, 4]] = True
+  ep = {"image": np.zeros((t, 8, 8, 3), np.uint8), "wrist_image": np.zeros((t, 8, 8, 3), np.uint8),
+        "state": rng.normal(size=(t, 8)).astype(np.float32), "action": acts, "language_instruction": "x",
+        "action_noised": noised}
+  ds = pipeline.WindowDataset([ep], horizon=4)
+  want = {0: [1, 1, 1, 1], 1: [1, 1, 1, 0], 2: [1, 1, 0, 0], 3: [1, 0, 0, 0], 4: [1, 0, 0, 0], 5: [1, 1, 1, 1]}
+  for pos, mask in want.items():
+    np.testing.assert_array_equal(ds[pos]["action_label_mask"], np.asarray(mask, bool), err_msg=f"pos {pos}")
+  clean = pipeline.WindowDataset([{k: v for k, v in ep.items() if k != "action_noised"}], horizon=4)
+  assert all(clean[i]["action_label_mask"].all() for i in range(len(clean)))
+  # Step 4 a no-op that the filter drops, and the only noised step: kept step 3 (raw 3) still sees it.
+  acts2, noised2 = acts.copy(), np.zeros(t, bool)
+  acts2[4, :6], acts2[4, 6], noised2[4] = 0.0, acts2[3, 6], True   # still, gripper unchanged: a no-op
+  ds2 = pipeline.WindowDataset([dict(ep, action=acts2, action_noised=noised2)], horizon=3, filter_noops=True)
+  np.testing.assert_array_equal(ds2._steps[0], [0, 1, 2, 3, 5, 6, 7, 8, 9])
+  np.testing.assert_array_equal(ds2[3]["action_label_mask"], [True, False, False])   # raw 3, 5, 6
+  np.testing.assert_array_equal(ds2[2]["action_label_mask"], [True, True, False])    # raw 2, 3, 5
+  with pytest.raises(ValueError, match=r"'action_noised' must be \[T=10\] bool"):
+    pipeline.WindowDataset([dict(ep, action_noised=noised[:5])], horizon=3)
+
+
 # ------------------------------------------------------------------ augmentation
 
 def test_augment_on_off_and_center_crop():

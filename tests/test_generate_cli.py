@@ -41,8 +41,9 @@ def _fake_episodes(calls):
   (its float reductions are not bitwise reproducible, so the trajectories drift)."""
   import numpy as np
 
-  def gen(suite, episodes_per_task, rng_seed, image_size, progress=False, action_noise=0.0):
-    calls.append(suite if not action_noise else (suite, action_noise))
+  def gen(suite, episodes_per_task, rng_seed, image_size, progress=False, action_noise=0.0, noise_burst=0):
+    calls.append(suite if not action_noise else (suite, action_noise) if not noise_burst
+                 else (suite, action_noise, noise_burst))
     rng = np.random.default_rng(len(calls))
     return [{"image": rng.integers(0, 255, (3, 4, 4, 3), np.uint8),
              "wrist_image": rng.integers(0, 255, (3, 4, 4, 3), np.uint8),
@@ -101,17 +102,24 @@ def test_noisy_demos_are_asked_for_and_cached_apart_from_the_clean_ones(tmp_path
   cfg.data.action_noise = 1.5
   with pytest.raises(train_lib.TrainingError, match=r"data.action_noise=1.5: .* must be in \[0, 1\]"):
     train_lib.resolve_data(cfg)
+  cfg.data.action_noise, cfg.data.noise_burst = 0.2, 4       # pushes: a third cache, the burst asked for
+  train_lib.resolve_data(cfg)
+  assert calls[-1] == ("goal", 0.2, 4)
+  assert (tmp_path / "demos" / f"goal_ep2_px{px}_s1_an0.2_b4_npz" / "COMPLETE").exists()
+  cfg.data.noise_burst = -1
+  with pytest.raises(train_lib.TrainingError, match=r"data.noise_burst=-1: must be a whole number"):
+    train_lib.resolve_data(cfg)
+  cfg.data.noise_burst, cfg.data.in_memory = 4, False  # the RLDS layout cannot keep the per-step noise flags
+  with pytest.raises(train_lib.TrainingError, match=r"data.noise_burst needs data.in_memory=True"):
+    train_lib.resolve_data(cfg)
 
 
-def test_expert_noise_moves_the_executed_actions_and_leaves_the_recorded_labels_clean():
-  """DART: the env steps with the expert's action plus noise on the six arm dims (the gripper
-  untouched), while the recorded `actions` are the expert's own; noise 0 executes them exactly.
-  A stand-in env whose qpos integrates the executed actions shows both."""
+def _integrating_env(B):
+  """A stand-in env whose qpos integrates the executed actions, and an expert that always acts
+  `label`: the executed noise is the per-step qpos change minus the label."""
   import jax
   import jax.numpy as jnp
   from types import SimpleNamespace
-  from ddvla_jax.envs import expert as expert_lib
-  B, T = 64, 50
 
   @jax.tree_util.register_dataclass
   @__import__("dataclasses").dataclass
@@ -134,20 +142,58 @@ def test_expert_noise_moves_the_executed_actions_and_leaves_the_recorded_labels_
   label = jnp.asarray([0.1, -0.2, 0.3, 0.0, 0.05, -0.05, 1.0], jnp.float32)
   expert = SimpleNamespace(tables=None, init=lambda s: None,
                            _act=lambda s, es, tab: (jnp.broadcast_to(label, (B, 7)), es))
+  return env, expert, np.asarray(label)
+
+
+def _executed_noise(final, traj, label):
+  executed = np.diff(np.concatenate([np.asarray(traj["joint_state"]), np.asarray(final.qpos[None, :, :7])]), axis=0)
+  return executed - label                                                                      # [T, B, 7]
+
+
+def test_expert_noise_moves_the_executed_actions_and_leaves_the_recorded_labels_clean():
+  """DART: the env steps with the expert's action plus noise on the six arm dims (the gripper
+  untouched), while the recorded `actions` are the expert's own; noise 0 executes them exactly."""
+  from ddvla_jax.envs import expert as expert_lib
+  B, T = 64, 50
+  env, expert, label = _integrating_env(B)
   tids, iids = np.zeros(B, np.int32), np.arange(B, dtype=np.int32)
   final, traj = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert,
                                       action_noise=0.2, noise_seed=5)
   np.testing.assert_array_equal(np.asarray(traj["actions"]), np.broadcast_to(label, (T, B, 7)))
-  executed = np.diff(np.concatenate([np.asarray(traj["joint_state"]), np.asarray(final.qpos[None, :, :7])]), axis=0)
-  noise = executed - np.asarray(label)                                                        # [T, B, 7]
+  noise = _executed_noise(final, traj, label)
   np.testing.assert_allclose(noise[..., 6], 0.0, atol=1e-6)
   assert 0.18 < noise[..., :6].std() < 0.22 and abs(noise[..., :6].mean()) < 0.02
   assert np.abs(np.corrcoef(noise[1:, :, 0].ravel(), noise[:-1, :, 0].ravel())[0, 1]) < 0.1  # fresh each step
-  final0, _ = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert, action_noise=0.0)
+  assert np.asarray(traj["noised"]).all()
+  final0, traj0 = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert, action_noise=0.0)
   np.testing.assert_allclose(np.asarray(final0.qpos[:, :7]), np.broadcast_to(label * T, (B, 7)), rtol=1e-5)
+  assert not np.asarray(traj0["noised"]).any()
   again, _ = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert,
                                    action_noise=0.2, noise_seed=5)
   np.testing.assert_array_equal(np.asarray(again.qpos), np.asarray(final.qpos))  # the seed fixes the noise
+
+
+def test_expert_noise_in_bursts_is_one_held_push_per_burst_flagged_step_by_step():
+  """noise_burst=L: runs of exactly L noised steps, one noise vector held over each run, clean
+  steps executed exactly, about a fifth of the steps noised; `noised` flags exactly those steps."""
+  from ddvla_jax.envs import expert as expert_lib
+  B, T, L = 64, 200, 4
+  env, expert, label = _integrating_env(B)
+  tids, iids = np.zeros(B, np.int32), np.arange(B, dtype=np.int32)
+  final, traj = expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert,
+                                      action_noise=0.2, noise_seed=3, noise_burst=L)
+  noised = np.asarray(traj["noised"])                                                          # [T, B]
+  noise = _executed_noise(final, traj, label)[..., :6]
+  np.testing.assert_allclose(noise[~noised], 0.0, atol=1e-5)
+  assert (np.abs(noise[noised]).max(-1) > 1e-3).all()
+  assert 0.15 < noised.mean() < 0.25
+  for b in range(B):
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], noised[:, b].astype(int), [0]])))
+    for start, stop in zip(edges[::2], edges[1::2]):
+      assert stop - start == L or stop == T                          # whole bursts (the last may be cut)
+      np.testing.assert_allclose(noise[start:stop, b], np.broadcast_to(noise[start, b], (stop - start, 6)), atol=1e-5)
+  with pytest.raises(ValueError, match=r"noise_burst=2.5: must be a whole number"):
+    expert_lib.run_expert(env, tids, iids, max_steps=T, record=True, expert=expert, action_noise=0.2, noise_burst=2.5)
 
 
 def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch):
@@ -173,7 +219,7 @@ def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch
   monkeypatch.setattr(suite_lib, "make_env", lambda s, p, image_size, seed: made.append(seed) or FakeEnv(seed))
   monkeypatch.setattr(expert_lib, "Expert", lambda env: experts.append(env.seed) or ("expert", env.seed))
 
-  def episodes(env, expert, task_id, init_ids, progress=None, action_noise=0.0, noise_seed=0):
+  def episodes(env, expert, task_id, init_ids, progress=None, action_noise=0.0, noise_seed=0, noise_burst=0):
     assert expert == ("expert", env.seed)  # each env is run with its own expert
     batches.append((task_id, env.seed, len(init_ids)))
     ok = np.array([not (isinstance(env.seed, tuple) and i % 7 == 0) for i in init_ids])  # stacked: 18 of 120 fail

@@ -201,3 +201,25 @@ def test_the_compiled_step_does_not_depend_on_the_action_statistics():
   fresh = lambda: jax.tree_util.tree_map(jnp.array, state)  # the step donates its state
   loss = lambda step: float(step(fresh(), batch, rng)[1]["loss"])
   assert loss(step_a) == loss(make(tok)) != loss(step_b)
+
+
+def test_labels_after_injected_noise_neither_supervise_nor_condition_the_diffusion_head():
+  """`action_label_mask` False (a label after a DART push): changing those actions changes
+  neither the loss nor the logits of the valid positions, since they are dropped from the loss
+  and kept masked in the inputs; with the mask all True the same change moves the loss."""
+  cfg, model, tok, state, _ = _setup("diffusion", steps=1)
+  prompts, actions = _task()
+  batch = _batch(prompts, actions, np.arange(8))
+  label = jnp.asarray(np.array([[True, False]] * 8))                    # [B, H=2]: step 1 follows a push
+  moved = actions.copy()
+  moved[:, 1, :6] = -moved[:, 1, :6]
+  apply_fn, ocfg = ts.vla_apply_fn(model), ts.ObjectiveConfig(objective="diffusion")
+  loss = lambda b: float(ts.loss_fn(state.params, apply_fn, b, jax.random.key(3), tok, ocfg)[0])
+  masked = dict(batch, action_label_mask=label)
+  masked_moved = dict(_batch(prompts, moved, np.arange(8)), action_label_mask=label)
+  assert loss(masked) == pytest.approx(loss(masked_moved), rel=1e-6)
+  every = jnp.ones_like(label)
+  assert abs(loss(dict(batch, action_label_mask=every)) -
+             loss(dict(_batch(prompts, moved, np.arange(8)), action_label_mask=every))) > 1e-3
+  # All True is the same loss as no mask at all (clean demos train exactly as before).
+  assert loss(dict(batch, action_label_mask=every)) == pytest.approx(loss(batch), rel=1e-6)

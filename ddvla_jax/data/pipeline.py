@@ -12,8 +12,15 @@ Batches (numpy, per host):
   proprio         [B, 8] float32            state normalized with the proprio q01/q99 stats
   actions         [B, H, 7] float32         raw (the trainer tokenizes with ActionTokenizer on the stats)
   action_pad_mask [B, H] bool
+  action_label_mask [B, H] bool             False where a label answers injected noise (below)
   instruction_ids [B] int32                 into `iterator.instructions` (strings can't go through jit)
   episode_index, step_index [B] int32       where each sample came from (kept-step index)
+
+Demos made with noise on the executed actions (DART pushes, `envs.expert.run_expert`) carry
+"action_noised" [T] bool per step. The label of chunk position j is the expert's answer to the
+state at t+j; when an executed action in t..t+j-1 was noised, that state holds a push the
+observation at t could not foresee, so `action_label_mask` marks it False and the trainer drops
+it from the loss (and keeps it masked in the diffusion head's inputs). All True without noise.
 
 Shuffling needs no shuffle buffer: each epoch is a seeded permutation of all
 sample indices (`seed`, `epoch`), so host memory holds only the low-dim
@@ -89,7 +96,7 @@ class WindowDataset:
     self.proprio_normalizer = Normalizer.from_stats(self.stats["proprio"])  # the one Policy also uses
     self.source.preload_lowdim()
     table: dict[str, int] = {}
-    self._actions, self._proprio, self._steps, self._instr = [], [], [], []
+    self._actions, self._proprio, self._steps, self._instr, self._pushes = [], [], [], [], []
     ep_ids, pos = [], []
     for e in range(len(self.source)):
       low = self.source.lowdim(e)
@@ -98,6 +105,10 @@ class WindowDataset:
       steps = np.nonzero(keep)[0].astype(np.int32)
       instr = low.get("instructions") or [low["language_instruction"]] * len(a)
       self._actions.append(a[steps])
+      noised = low.get("action_noised")
+      # pushes[k]: noised executed steps before kept step k (noised no-ops filtered out still count)
+      self._pushes.append(None if noised is None else
+                          np.concatenate([[0], np.cumsum(np.asarray(noised, bool))])[steps].astype(np.int32))
       self._proprio.append(self.proprio_normalizer(np.asarray(low["state"])[steps]))
       self._steps.append(steps)
       self._instr.append(np.array([table.setdefault(instr[t], len(table)) for t in steps], np.int32))
@@ -118,6 +129,14 @@ class WindowDataset:
     mask = idx < len(a)
     return a[np.minimum(idx, len(a) - 1)], mask
 
+  def label_mask(self, episode: int, pos: int) -> np.ndarray:
+    """`[H]` bool: True where no noised executed step lies between kept step `pos` and the label."""
+    pushes = self._pushes[episode]
+    if pushes is None:
+      return np.ones(self.horizon, bool)
+    idx = np.minimum(pos + np.arange(self.horizon), len(pushes) - 1)
+    return pushes[idx] == pushes[pos]
+
   def action_chunks(self) -> np.ndarray:
     """`[N, H, 7]` the raw action chunk of every sample, in index order (what a fitted action
     codec, e.g. FAST's BPE, is fitted on)."""
@@ -129,7 +148,7 @@ class WindowDataset:
     imgs = self.source.step_images(e, int(self._steps[e][p]))
     images = np.stack([resize_image(np.asarray(imgs[k]), self.image_size) for k in IMAGE_KEYS])
     return {"images": images, "proprio": self._proprio[e][p], "actions": actions, "action_pad_mask": mask,
-            "instruction_ids": self._instr[e][p], "episode_index": np.int32(e), "step_index": np.int32(p)}
+            "action_label_mask": self.label_mask(e, p), "instruction_ids": self._instr[e][p], "episode_index": np.int32(e), "step_index": np.int32(p)}
 
 
 def _collate(samples: list[dict]) -> dict:

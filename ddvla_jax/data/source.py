@@ -21,7 +21,8 @@ class EpisodeSource(Protocol):
     len(src)                  number of episodes
     src.lowdim(i)             {"state": [T, 8] float32, "action": [T, 7] float32,
                                "instructions": list[str] of length T, "language_instruction": str}
-                              (RLDSDataset adds "file_path": str); no image is decoded
+                              (RLDSDataset adds "file_path": str; in-memory noisy demos
+                              "action_noised": [T] bool); no image is decoded
     src.step_images(i, t)     {"image": [H, W, 3] uint8, "wrist_image": [H, W, 3] uint8}
     src[i]                    the whole episode dict as in `spec.validate_episode`
     src.preload_lowdim()      reads every episode's low-dim data up front (may be a no-op)
@@ -63,8 +64,11 @@ class InMemoryEpisodes:
   def lowdim(self, i: int) -> dict:
     e = self._eps[i]
     n = e["action"].shape[0]
-    return {"state": e["state"], "action": e["action"], "language_instruction": e["language_instruction"],
-            "instructions": [e["language_instruction"]] * n}
+    out = {"state": e["state"], "action": e["action"], "language_instruction": e["language_instruction"],
+           "instructions": [e["language_instruction"]] * n}
+    if e.get("action_noised") is not None:
+      out["action_noised"] = e["action_noised"]
+    return out
 
   def step_images(self, i: int, t: int) -> dict:
     e = self._eps[i]

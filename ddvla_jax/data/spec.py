@@ -168,8 +168,8 @@ def validate_episode(ep: dict, index: int, image_size=None) -> dict:
   """Checks one input episode dict and returns it with arrays as numpy.
 
   `ep`: {"image": [T, H, W, 3] uint8, "wrist_image": [T, H, W, 3] uint8, "state": [T, 8] float32,
-  "action": [T, 7] float32, "language_instruction": str}; optional "joint_state": [T, 7]
-  and "file_path": str.
+  "action": [T, 7] float32, "language_instruction": str}; optional "joint_state": [T, 7],
+  "action_noised": [T] bool (DART demos: the executed action carried noise) and "file_path": str.
   """
   if not isinstance(ep, dict):
     raise TypeError(f"episode {index} must be a dict; got {type(ep).__name__}")
@@ -191,6 +191,11 @@ def validate_episode(ep: dict, index: int, image_size=None) -> dict:
     if js.shape != (t, JOINT_STATE_DIM):
       raise ValueError(f"episode {index}: 'joint_state' must be [T={t}, {JOINT_STATE_DIM}]; got shape {js.shape}")
     out["joint_state"] = js.astype(np.float32)
+  if ep.get("action_noised") is not None:
+    noised = np.asarray(ep["action_noised"])
+    if noised.shape != (t,):
+      raise ValueError(f"episode {index}: 'action_noised' must be [T={t}] bool; got shape {noised.shape}")
+    out["action_noised"] = noised.astype(bool)
   hw = None if image_size is None else size_hw(image_size)
   for k in IMAGE_KEYS:
     im = np.asarray(ep[k])

@@ -105,20 +105,33 @@ def check_action_noise(value: float, name: str = "action_noise") -> float:
   return float(value)
 
 
+def check_noise_burst(value: int, name: str = "noise_burst") -> int:
+  """`value` as an int, or ValueError naming `name` when it is not a burst length in [0, 100] steps."""
+  if int(value) != float(value) or not 0 <= int(value) <= 100:
+    raise ValueError(f"{name}={value}: must be a whole number of control steps in [0, 100] (0: noise at every step)")
+  return int(value)
+
+
 def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=None, progress=None,
-               action_noise: float = 0.0, noise_seed: int = 0):
+               action_noise: float = 0.0, noise_seed: int = 0, noise_burst: int = 0):
   """Runs the expert on a batch.
 
   action_noise: std of Gaussian noise added to the executed arm action (the 6 position and
-  rotation dims, in action units; the gripper is left alone), i.i.d. per step and env, drawn
-  from `noise_seed`. The recorded `actions` stay the expert's clean actions, so demos show it
-  correcting states its own plan would never visit (DART, Laskey et al. 2017): a policy that
-  drifts off the expert's path has seen the way back. 0 leaves the rollout exactly as before.
+  rotation dims, in action units; the gripper is left alone), drawn from `noise_seed`. The
+  recorded `actions` stay the expert's clean actions, so demos show it correcting states its own
+  plan would never visit (DART, Laskey et al. 2017): a policy that drifts off the expert's path
+  has seen the way back. 0 leaves the rollout exactly as before.
+  noise_burst: 0 draws fresh noise at every step and env. L > 0 gives pushes instead: a burst
+  starts at a clean step with probability 1 / (4 L), holds one noise vector for L steps (a
+  drift of L steps, not a jitter that averages out), and is followed by at least one clean step, so about a
+  fifth of the steps are noised and the clean stretches between pushes are what a chunk's
+  labels can be learned from (`noised` below; the window pipeline masks labels past a push).
 
   Returns (final EnvState, trajectory dict or None). With record=True the
   trajectory holds images [T, B, V, H, W, 3], proprio [T, B, 8] (the obs the
-  action was taken from), joint_state [T, B, 7] (arm joints), actions [T, B, 7]
-  and done [T, B] (done *before* the step, i.e. padding to drop), recorded in
+  action was taken from), joint_state [T, B, 7] (arm joints), actions [T, B, 7],
+  noised [T, B] bool (the executed action carried injected noise) and done [T, B] (done
+  *before* the step, i.e. padding to drop), recorded in
   segments of a few control steps (one compiled `lax.scan` reused), calling
   `progress(steps_done)` once each has run, so that long CPU runs show movement.
   Without record the batch runs in one while loop that stops once all are done.
@@ -130,7 +143,8 @@ def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=Non
     max_steps = int(np.max(env.max_steps(np.asarray(task_ids))))
   max_steps = int(max_steps)
   init_fn, seg_fn, run_fn = _rollout_fns(env, expert, max_steps)
-  noise = (jnp.float32(check_action_noise(action_noise)), jax.random.PRNGKey(noise_seed))  # traced: any level, one program
+  noise = (jnp.float32(check_action_noise(action_noise)), jnp.int32(check_noise_burst(noise_burst)),
+           jax.random.PRNGKey(noise_seed))  # traced: any level and burst, one program
   if not record:
     return run_fn(task_ids, init_ids, expert.tables, noise)
   # The largest segment <= 25 steps that divides the limit: every segment is the
@@ -160,21 +174,31 @@ def _rollout_fns(env, expert, max_steps):
     return _FN_CACHE[key]
 
   def body(tables, carry, record):
-    state, es, (std, key) = carry
+    state, es, (std, burst, key, held, left) = carry
     a, es = expert._act(state, es, tables)
-    key, sub = jax.random.split(key)
-    arm = std * jax.random.normal(sub, a[:, :6].shape, a.dtype)                    # [B, 6]
+    key, k_draw, k_start = jax.random.split(key, 3)
+    fresh = std * jax.random.normal(k_draw, a[:, :6].shape, a.dtype)               # [B, 6]
+    # Bursts (burst > 0): a clean env starts one with probability 1 / (4 burst), its draw held;
+    # left: noised steps still to come (> 0), 0 clean, -1 the clean step right after a burst.
+    start = (left == 0) & (jax.random.uniform(k_start, left.shape) * 4 * burst < 1)
+    left = jnp.where(start, burst, left)
+    held = jnp.where(start[:, None], fresh, held)
+    noised = jnp.where(burst > 0, left > 0, True) & (std > 0)                       # [B]
+    arm = jnp.where(burst > 0, jnp.where((left > 0)[:, None], held, 0.0), fresh)
+    left = jnp.where(left > 1, left - 1, jnp.where(left == 1, -1, 0))  # -1: a burst's next step stays clean
     new = env.step(state, a.at[:, :6].add(arm))  # executed: noisy; recorded below: the clean label
     out = None
     if record:
-      out = dict(images=state.obs["images"], proprio=state.obs["proprio"], actions=a,
+      out = dict(images=state.obs["images"], proprio=state.obs["proprio"], actions=a, noised=noised,
                  done=state.done, joint_state=state.data.qpos[:, env.ridx.arm_qadr])
-    return (new, es, (std, key)), out
+    return (new, es, (std, burst, key, held, left)), out
 
   @jax.jit
   def init_fn(task_ids, init_ids, noise):
     state = env.reset(jax.random.PRNGKey(0), task_ids, init_ids)
-    return state, expert.init(state), noise
+    b = task_ids.shape[0]
+    std, burst, key = noise
+    return state, expert.init(state), (std, burst, key, jnp.zeros((b, 6), jnp.float32), jnp.zeros((b,), jnp.int32))
 
   @functools.partial(jax.jit, static_argnums=2)
   def seg_fn(carry, tables, n):

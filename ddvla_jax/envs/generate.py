@@ -29,13 +29,13 @@ def suite_names(spec: str) -> tuple:
 
 
 def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progress=None, action_noise=0.0,
-                       noise_seed=0):
+                       noise_seed=0, noise_burst=0):
   import jax
   from ddvla_jax.envs import expert as expert_lib
   tids = np.full((len(init_ids),), task_id, np.int32)
   state, traj = expert_lib.run_expert(env, tids, np.asarray(init_ids, np.int32), record=True,
                                       expert=expert, progress=progress, action_noise=action_noise,
-                                      noise_seed=noise_seed)
+                                      noise_seed=noise_seed, noise_burst=noise_burst)
   traj = jax.device_get(traj)
   success = np.asarray(state.success)
   steps = np.asarray(state.steps)
@@ -50,6 +50,8 @@ def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progre
           "action": np.asarray(traj["actions"][:n, b], np.float32),
           "joint_state": np.asarray(traj["joint_state"][:n, b], np.float32),
           "language_instruction": instr}
+    if action_noise > 0:  # which executed actions were noised: the pipeline masks the labels they make unforeseeable
+      ep["action_noised"] = np.asarray(traj["noised"][:n, b], bool)
     imgs = traj["images"][:n, b]
     if "agentview" in views:
       ep["image"] = np.asarray(imgs[:, views.index("agentview")])
@@ -60,14 +62,15 @@ def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progre
 
 
 def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation=None, progress=True,
-                   stats=None, action_noise=0.0):
+                   stats=None, action_noise=0.0, noise_burst=0):
   if episodes_per_task <= 0:
     raise ValueError(f"episodes_per_task must be positive, got {episodes_per_task}")
-  from ddvla_jax.envs.expert import check_action_noise
-  check_action_noise(action_noise)  # before the first compile (run_expert checks it too)
+  from ddvla_jax.envs.expert import check_action_noise, check_noise_burst
+  check_action_noise(action_noise)  # before the first compile (run_expert checks them too)
+  check_noise_burst(noise_burst)
   for name in suite_names(suite):
     yield from _iter_suite_episodes(name, episodes_per_task, rng_seed, image_size, perturbation, progress, stats,
-                                    action_noise)
+                                    action_noise, noise_burst)
 
 
 SEED_STRIDE = 7919   # init seed of the k-th table of 50 inits beyond the first: rng_seed + SEED_STRIDE * k
@@ -75,11 +78,12 @@ MAX_BATCH = 200      # inits per expert batch (a 128 px batch records ~30 MB of 
 
 
 def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress, stats,
-                         action_noise=0.0):
+                         action_noise=0.0, noise_burst=0):
   """Per task, inits 0..E-1 of the stacked tables of seeds rng_seed + SEED_STRIDE * k (k < ceil(E / 50),
   one env, so one compiled expert rollout and batches of up to MAX_BATCH inits), then, for inits
   the expert failed, the tables of further seeds until E demos are kept. With action_noise > 0 the
-  executed actions are noised (`expert.run_expert`), a noise stream per (task, table, first init)."""
+  executed actions are noised (`expert.run_expert`; in bursts of `noise_burst` steps when > 0), a noise
+  stream per (task, table, first init)."""
   import jax
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import suite as suite_lib
@@ -127,7 +131,8 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
         base, span = bar.n, len(ids) / episodes_per_task / limit  # this batch's share of the task
         tick = lambda steps, base=base, span=span: bar.update(min(base + steps * span, t + 1) - bar.n)
       noise_seed = (rng_seed * 1_000_003 + t * 10_007 + k * 101 + int(ids[0])) % (2 ** 31)
-      eps, succ = _episodes_for_task(e, ex, t, ids, progress=tick, action_noise=action_noise, noise_seed=noise_seed)
+      eps, succ = _episodes_for_task(e, ex, t, ids, progress=tick, action_noise=action_noise, noise_seed=noise_seed,
+                                     noise_burst=noise_burst)
       if stats is not None:
         stats.setdefault(env.task_names[t], []).extend(succ.tolist())
       for ep in eps[:episodes_per_task - done]:
@@ -143,12 +148,14 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
 
 
 def generate_episodes(suite: str, episodes_per_task: int, rng_seed: int = 1, image_size: int = 128,
-                      perturbation: str | None = None, progress: bool = False, action_noise: float = 0.0) -> list:
+                      perturbation: str | None = None, progress: bool = False, action_noise: float = 0.0,
+                      noise_burst: int = 0) -> list:
   """In-memory demos: list of {"image", "wrist_image": [T, H, W, 3] uint8, "state": [T, 8],
   "action": [T, 7] float32, "language_instruction": str}, successful episodes only.
-  action_noise: DART noise on the executed actions, the recorded ones clean (`expert.run_expert`)."""
+  action_noise: DART noise on the executed actions, the recorded ones clean (`expert.run_expert`),
+  held over bursts of `noise_burst` steps when > 0; noisy episodes also hold "action_noised": [T] bool."""
   return list(_iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress,
-                             action_noise=action_noise))
+                             action_noise=action_noise, noise_burst=noise_burst))
 
 
 def cached_episodes(cache_dir: str, make) -> list:
@@ -211,25 +218,32 @@ def main(argv=None):
   p.add_argument("--name", default=None, help="dataset name (default mjx_<suite>)")
   p.add_argument("--action-noise", type=float, default=0.0,
                  help="std of Gaussian noise on the executed arm actions, the recorded labels clean (DART)")
+  p.add_argument("--noise-burst", type=int, default=0,
+                 help="0: fresh noise at every step; L > 0: pushes of L steps with clean stretches between")
   args = p.parse_args(argv)
   try:
     suite_names(args.suite)
   except ValueError as e:
     p.error(str(e))
-  from ddvla_jax.envs.expert import check_action_noise
+  from ddvla_jax.envs.expert import check_action_noise, check_noise_burst
   try:
     check_action_noise(args.action_noise, "--action-noise")
+    check_noise_burst(args.noise_burst, "--noise-burst")
   except ValueError as e:
     p.error(str(e))
   from ddvla_jax.data import rlds
   from ddvla_jax.envs import video
+  if args.action_noise and args.noise_burst:
+    print("note: the RLDS layout has no field for the per-step noise flags, so a trainer reading this dataset "
+          "cannot mask the labels after a push; train.py makes such demos itself with "
+          "--config.data.noise_burst and --config.data.in_memory=True", flush=True)
   os.makedirs(args.out, exist_ok=True)
   vid_dir = os.path.join(args.out, "videos")
   seen = set()
 
   def episodes():
     for ep in _iter_episodes(args.suite, args.episodes_per_task, args.seed, args.image_size,
-                             args.perturbation, action_noise=args.action_noise):
+                             args.perturbation, action_noise=args.action_noise, noise_burst=args.noise_burst):
       if args.video and ep["language_instruction"] not in seen:
         seen.add(ep["language_instruction"])
         os.makedirs(vid_dir, exist_ok=True)
