@@ -364,4 +364,11 @@ def test_expert_eval_refuses_a_bad_noise_and_a_results_file_of_another_noise(tmp
   out.write_text(json.dumps({"device": "cpu", "results": {"spatial": {}}}))
   with pytest.raises(SystemExit):
     expert_eval.main(["--suites=spatial", "--action-noise=0.1", f"--out={out}"])
-  assert "holds results at action noise 0.0, not 0.1" in capsys.readouterr().err
+  assert "holds results at action noise 0.0, burst 0, not 0.1, burst 0" in capsys.readouterr().err
+  out.write_text(json.dumps({"device": "cpu", "action_noise": 0.1, "results": {"spatial": {}}}))
+  with pytest.raises(SystemExit):  # the same level in pushes is another experiment too
+    expert_eval.main(["--suites=spatial", "--action-noise=0.1", "--noise-burst=4", f"--out={out}"])
+  assert "burst 0, not 0.1, burst 4" in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    expert_eval.main(["--suites=spatial", "--action-noise=0.1", "--noise-burst=-2"])
+  assert "--noise-burst=-2: must be a whole number" in capsys.readouterr().err

@@ -4,7 +4,7 @@
 
 All (task, init) episodes of a suite run batched (no rendering). Writes JSON and prints
 a markdown table. `--action-noise=S` adds Gaussian noise of std S to the executed arm actions
-(`expert.run_expert`): how precisely a task must be executed, i.e. how far a policy may stray
+(`expert.run_expert`; `--noise-burst=L` holds each draw over pushes of L steps): how precisely a task must be executed, i.e. how far a policy may stray
 from the expert's actions before it fails (docs/expert_success.md).
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ from ddvla_jax.hardware import device_name
 
 def evaluate(suite: str, perturbation: str | None = None, inits: int = 50, tasks=None,
              batch: int | None = None, first_init: int = 0, action_noise: float = 0.0,
-             noise_seed: int = 0) -> dict:
+             noise_seed: int = 0, noise_burst: int = 0) -> dict:
   """Expert success per task over init states first_init..first_init+inits-1.
 
   All (task, init) episodes of the suite run in batches of `batch` (default:
@@ -45,7 +45,7 @@ def evaluate(suite: str, perturbation: str | None = None, inits: int = 50, tasks
     pad = batch - len(t)  # keep one compiled shape
     state, _ = expert_lib.run_expert(env, np.pad(t, (0, pad), mode="edge"),
                                      np.pad(i, (0, pad), mode="edge"), expert=ex, action_noise=action_noise,
-                                     noise_seed=noise_seed + lo // batch)
+                                     noise_seed=noise_seed + lo // batch, noise_burst=noise_burst)
     n = len(t)
     succ[sl] = np.asarray(jax.device_get(state.success))[:n]
     steps[sl] = np.asarray(state.steps)[:n]
@@ -84,12 +84,14 @@ def main(argv=None):
   p.add_argument("--action-noise", type=float, default=0.0,
                  help="std of Gaussian noise on the executed arm actions (action units, [0, 1])")
   p.add_argument("--noise-seed", type=int, default=0)
+  p.add_argument("--noise-burst", type=int, default=0, help="0: fresh noise each step; L: pushes of L steps")
   p.add_argument("--out", default=None, help="JSON file (merged with an existing one of the same noise)")
   p.add_argument("--cache-dir", default=None, help="jax persistent compilation cache")
   args = p.parse_args(argv)
-  from ddvla_jax.envs.expert import check_action_noise
+  from ddvla_jax.envs.expert import check_action_noise, check_noise_burst
   try:
     check_action_noise(args.action_noise, "--action-noise")
+    check_noise_burst(args.noise_burst, "--noise-burst")
   except ValueError as e:
     p.error(str(e))
   import jax
@@ -99,18 +101,21 @@ def main(argv=None):
   if args.out and os.path.exists(args.out):
     with open(args.out) as f:
       prev = json.load(f)
-    if float(prev.get("action_noise", 0.0)) != args.action_noise:
-      p.error(f"{args.out} holds results at action noise {prev.get('action_noise', 0.0)}, not "
-              f"{args.action_noise}: name another --out")
+    have = (float(prev.get("action_noise", 0.0)), int(prev.get("noise_burst", 0)))
+    if have != (args.action_noise, args.noise_burst):
+      p.error(f"{args.out} holds results at action noise {have[0]}, burst {have[1]}, not "
+              f"{args.action_noise}, burst {args.noise_burst}: name another --out")
     results = prev.get("results", {})
   tasks = None if args.tasks is None else [int(x) for x in args.tasks.split(",")]
   for s in args.suites.split(","):
     results.setdefault(s, {}).update(evaluate(s, args.perturbation, args.inits, tasks, args.batch,
-                                               args.first_init, args.action_noise, args.noise_seed))
+                                               args.first_init, args.action_noise, args.noise_seed,
+                                               args.noise_burst))
     if args.out:
       with open(args.out, "w") as f:
         json.dump(dict(device=f"{device_name()}, jax {jax.__version__}", perturbation=args.perturbation,
-                       action_noise=args.action_noise, noise_seed=args.noise_seed, results=results), f, indent=1)
+                       action_noise=args.action_noise, noise_burst=args.noise_burst, noise_seed=args.noise_seed,
+                       results=results), f, indent=1)
   print(markdown(results))
 
 
