@@ -88,19 +88,15 @@ def _mjx_dataset_name(cfg) -> str:
   return "ddvla_mjx_" + cfg.data.suite.replace(",", "_")
 
 
-def _action_noise(cfg) -> float:
-  """data.action_noise (default 0: clean demos), refused outside [0, 1] before any demo is made."""
+def _demo_noise(cfg) -> tuple[float, int]:
+  """(data.action_noise, data.noise_burst), default (0, 0): clean demos; refused before any demo is
+  made when the std is outside [0, 1] or the burst not a whole number of steps in [0, 100]."""
   noise = float(cfg.data.get("action_noise", 0.0))
   if not 0.0 <= noise <= 1.0:
     raise TrainingError(f"data.action_noise={noise}: the std of the demos' executed-action noise must be in [0, 1]")
-  return noise
-
-
-def _noise_burst(cfg) -> int:
-  """data.noise_burst (default 0: noise at every step), refused unless a whole number in [0, 100]."""
   from ddvla_jax.envs.expert import check_noise_burst
   try:
-    return check_noise_burst(cfg.data.get("noise_burst", 0), "data.noise_burst")
+    return noise, check_noise_burst(cfg.data.get("noise_burst", 0), "data.noise_burst")
   except ValueError as e:
     raise TrainingError(str(e)) from e
 
@@ -108,7 +104,7 @@ def _noise_burst(cfg) -> int:
 def _mjx_demo_dir(cfg, demo_seed: int) -> str:
   root = cfg.data.cache_dir or os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")),
                                             "ddvla_jax", "mjx_demos")
-  noise, burst = _action_noise(cfg), _noise_burst(cfg)
+  noise, burst = _demo_noise(cfg)
   return os.path.join(root, f"{cfg.data.suite.replace(',', '_')}_ep{cfg.data.episodes_per_task}_px{cfg.data.render_size}"
                             f"_s{demo_seed}" + (f"_an{noise:g}" if noise else "") + (f"_b{burst}" if noise and burst else ""))
 
@@ -134,7 +130,7 @@ def resolve_data(cfg):
   except ValueError as e:
     raise TrainingError(f"data.suite={cfg.data.suite!r}: {e}") from e
   demo_seed = _demo_seed(cfg)
-  noise, burst = _action_noise(cfg), _noise_burst(cfg)
+  noise, burst = _demo_noise(cfg)
   if noise and burst and not cfg.data.get("in_memory", False):
     raise TrainingError("data.noise_burst needs data.in_memory=True: the loss masks labels past a push by the "
                         "demos' per-step noise flags, which the RLDS layout has no field for")

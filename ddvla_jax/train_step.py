@@ -311,8 +311,7 @@ def token_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveC
   """Cross-entropy of the token heads (diffusion, parallel, ar, fast)."""
   tokens, weights = tokenizer.targets(batch, _step_weights(batch, cfg))
   inputs, loss_mask = make_action_inputs(cfg, tokens, rng, tokenizer.mask_id)
-  if "action_label_mask" in batch and decoder_for_objective(cfg.objective) == "diffusion" \
-      and tokens.shape[1] == batch["action_label_mask"].shape[1] * tokenizer.action_dim:
+  if "action_label_mask" in batch and decoder_for_objective(cfg.objective) == "diffusion":  # K-bin tokens: [B, H*D]
     # A label after injected noise is no context either: kept masked, as at inference before it is decoded.
     # (Labels are valid on a prefix of the chunk, so AR teacher forcing never sees an invalid one.)
     keep = jnp.repeat(batch["action_label_mask"], tokenizer.action_dim, axis=1)

@@ -148,7 +148,8 @@ class WindowDataset:
     imgs = self.source.step_images(e, int(self._steps[e][p]))
     images = np.stack([resize_image(np.asarray(imgs[k]), self.image_size) for k in IMAGE_KEYS])
     return {"images": images, "proprio": self._proprio[e][p], "actions": actions, "action_pad_mask": mask,
-            "action_label_mask": self.label_mask(e, p), "instruction_ids": self._instr[e][p], "episode_index": np.int32(e), "step_index": np.int32(p)}
+            "action_label_mask": self.label_mask(e, p), "instruction_ids": self._instr[e][p],
+            "episode_index": np.int32(e), "step_index": np.int32(p)}
 
 
 def _collate(samples: list[dict]) -> dict:

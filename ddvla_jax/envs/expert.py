@@ -184,7 +184,7 @@ def _rollout_fns(env, expert, max_steps):
     left = jnp.where(start, burst, left)
     held = jnp.where(start[:, None], fresh, held)
     noised = jnp.where(burst > 0, left > 0, True) & (std > 0)                       # [B]
-    arm = jnp.where(burst > 0, jnp.where((left > 0)[:, None], held, 0.0), fresh)
+    arm = jnp.where(noised[:, None], jnp.where(burst > 0, held, fresh), 0.0)        # [B, 6]
     left = jnp.where(left > 1, left - 1, jnp.where(left == 1, -1, 0))  # -1: a burst's next step stays clean
     new = env.step(state, a.at[:, :6].add(arm))  # executed: noisy; recorded below: the clean label
     out = None
