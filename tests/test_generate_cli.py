@@ -372,3 +372,22 @@ def test_expert_eval_refuses_a_bad_noise_and_a_results_file_of_another_noise(tmp
   with pytest.raises(SystemExit):
     expert_eval.main(["--suites=spatial", "--action-noise=0.1", "--noise-burst=-2"])
   assert "--noise-burst=-2: must be a whole number" in capsys.readouterr().err
+
+
+def test_noise_flags_are_kept_with_pushes_only(monkeypatch):
+  """The label mask is for pushes: i.i.d. noise flags every step, which would mask all but the
+  first label of every chunk in memory while the RLDS path (no flags) keeps them all, so demos
+  carry `action_noised` only when noise_burst > 0 and both paths train i.i.d. DART alike."""
+  from types import SimpleNamespace
+  from ddvla_jax.envs import expert as expert_lib
+  from ddvla_jax.envs import generate
+  T, B = 4, 2
+  traj = {"proprio": np.zeros((T, B, 8)), "actions": np.zeros((T, B, 7)), "joint_state": np.zeros((T, B, 7)),
+          "noised": np.ones((T, B), bool), "images": np.zeros((T, B, 2, 2, 2, 3), np.uint8)}
+  state = SimpleNamespace(success=np.ones(B, bool), steps=np.full(B, T))
+  monkeypatch.setattr(expert_lib, "run_expert", lambda *a, **k: (state, traj))
+  env = SimpleNamespace(instructions=lambda ids: ["x"], cameras=("agentview", "wrist"))
+  iid, _ = generate._episodes_for_task(env, None, 0, [0, 1], action_noise=0.1, noise_burst=0)
+  pushed, _ = generate._episodes_for_task(env, None, 0, [0, 1], action_noise=0.1, noise_burst=4)
+  assert all("action_noised" not in ep for ep in iid)
+  assert all(ep["action_noised"].shape == (T,) and ep["action_noised"].all() for ep in pushed)

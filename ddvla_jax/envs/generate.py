@@ -50,7 +50,9 @@ def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progre
           "action": np.asarray(traj["actions"][:n, b], np.float32),
           "joint_state": np.asarray(traj["joint_state"][:n, b], np.float32),
           "language_instruction": instr}
-    if action_noise > 0:  # which executed actions were noised: the pipeline masks the labels they make unforeseeable
+    # Which executed actions a push noised: the pipeline masks the labels they make unforeseeable. Not for
+    # i.i.d. noise (every step noised: only chunk position 0 would train), which trains unmasked as on RLDS.
+    if action_noise > 0 and noise_burst > 0:
       ep["action_noised"] = np.asarray(traj["noised"][:n, b], bool)
     imgs = traj["images"][:n, b]
     if "agentview" in views:
