@@ -101,6 +101,9 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.objective.objective = objective
   c.objective.schedule = "cosine"
   c.objective.unmasked_loss_weight = 0.0
+  # K-bin heads (diffusion, parallel, ar): > 0 trains on HL-Gauss soft targets of this width in bins
+  # (ActionTokenizer.soft_targets; gripper dims stay one-hot); 0 is the one-hot cross-entropy.
+  c.objective.label_sigma = 0.0
   c.objective.loss_on_padded_actions = True
   if objective == "fast":  # the FAST paper's recipe (ddvla_jax/fast.py)
     c.objective.fast_vocab_size = 1024

@@ -34,6 +34,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.scipy.special import erf
 
 
 @jax.tree_util.register_dataclass
@@ -154,6 +155,26 @@ class ActionTokenizer:
   def decode(self, ids: jax.Array) -> jax.Array:
     """`ids: [..., D] int` -> un-normalized actions at bin centers, float32."""
     return self.unnormalize(self.decode_normalized(ids))
+
+  def soft_targets(self, actions: jax.Array, sigma: float) -> jax.Array:
+    """HL-Gauss targets: `actions: [B, H, D]` raw, `sigma` > 0 in bins -> `[B, L=H*D, K]` float32,
+    time-major like `chunk`, each row summing to 1.
+
+    A non-binary dim's row is the mass of N(u, sigma^2) on each bin [k, k+1) of the continuous bin
+    coordinate u = (x + 1) / 2 * K of its normalized (clipped) value x, renormalized over [0, K), so
+    p_k = Phi((k + 1 - u) / sigma) - Phi((k - u) / sigma) up to that factor; a binary (gripper) dim's
+    row is the one-hot of its token."""
+    x = self.normalize(actions)
+    if x.ndim != 3:
+      raise ValueError(f"soft_targets expects [B, H, D]; got shape {tuple(x.shape)}")
+    k = self.num_bins
+    u = (x + 1.0) * 0.5 * k                                                   # [B, H, D]
+    edges = jnp.arange(k + 1, dtype=jnp.float32)                              # bin k is [k, k+1)
+    cdf = erf((edges - u[..., None]) / (sigma * np.sqrt(2.0)))                # 2 Phi - 1, [B, H, D, K+1]
+    p = jnp.maximum(cdf[..., 1:] - cdf[..., :-1], 0.0)                        # no tail bin below 0 by rounding
+    p = p / p.sum(-1, keepdims=True)
+    p = jnp.where(self.binary[:, None], jax.nn.one_hot(self.encode(actions), k, dtype=jnp.float32), p)
+    return p.reshape(p.shape[0], -1, k)
 
   @staticmethod
   def chunk(ids: jax.Array) -> jax.Array:

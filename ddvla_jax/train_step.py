@@ -25,7 +25,8 @@ losses never look at which codec a head uses.
 
 `unmasked_loss_weight` (an option, docs/design.md; default 0) adds a loss on the
 positions that were left unmasked, so the probability that re-masking reads
-for committed tokens is trained.
+for committed tokens is trained. `label_sigma` (default 0: one-hot) trains the K-bin heads on
+HL-Gauss targets (`ActionTokenizer.soft_targets`), so a near bin costs less than a far one.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ import numpy as np
 import optax
 
 from ddvla_jax import masking
-from ddvla_jax.policy_spec import HEADS, decoder_for_objective
+from ddvla_jax.policy_spec import HEADS, codec_for_objective, decoder_for_objective
 from ddvla_jax.tokenizer import ActionTokenizer
 
 OBJECTIVES = tuple(HEADS)
@@ -55,6 +56,7 @@ class ObjectiveConfig:
   fast_vocab_size: int = 1024          # fast: BPE vocabulary, DCT scale, token block length (0: fitted)
   fast_scale: float = 10.0
   fast_max_len: int = 0
+  label_sigma: float = 0.0             # K-bin heads: HL-Gauss target width in bins (0: one-hot CE)
 
   def __post_init__(self):
     if self.objective not in OBJECTIVES:
@@ -63,6 +65,11 @@ class ObjectiveConfig:
       raise ValueError(f"schedule={self.schedule!r} is not one of {masking.SCHEDULES}")
     if self.unmasked_loss_weight < 0:
       raise ValueError(f"unmasked_loss_weight must be >= 0; got {self.unmasked_loss_weight}")
+    if self.label_sigma < 0:
+      raise ValueError(f"label_sigma must be >= 0; got {self.label_sigma}")
+    if self.label_sigma > 0 and codec_for_objective(self.objective) != "bins":
+      raise ValueError(f"label_sigma={self.label_sigma} smooths K-bin targets; objective={self.objective!r} "
+                       f"has {codec_for_objective(self.objective)!r} targets")
 
 
 
@@ -277,16 +284,22 @@ def make_action_inputs(cfg: ObjectiveConfig, tokens: jax.Array, rng: jax.Array,
 
 
 def masked_cross_entropy(logits: jax.Array, targets: jax.Array, loss_mask: jax.Array,
-                         weights: jax.Array | None = None) -> Tuple[jax.Array, jax.Array]:
+                         weights: jax.Array | None = None,
+                         soft_targets: jax.Array | None = None) -> Tuple[jax.Array, jax.Array]:
   """Mean CE and accuracy over `loss_mask` positions (mean over tokens in the batch).
 
   logits [B, L, K] float32, targets [B, L] int32, loss_mask [B, L] bool,
-  weights [B, L] optional extra per-token weights (0 drops a token).
+  weights [B, L] optional extra per-token weights (0 drops a token),
+  soft_targets [B, L, K] optional target distributions (`ActionTokenizer.soft_targets`): the CE is
+  then -sum_k p_k log softmax(logits)_k; the accuracy is still argmax == `targets`.
   """
   w = loss_mask.astype(jnp.float32)
   if weights is not None:
     w = w * weights
-  ce = optax.softmax_cross_entropy_with_integer_labels(logits.astype(jnp.float32), targets)
+  if soft_targets is None:
+    ce = optax.softmax_cross_entropy_with_integer_labels(logits.astype(jnp.float32), targets)
+  else:
+    ce = optax.softmax_cross_entropy(logits.astype(jnp.float32), soft_targets)
   denom = jnp.maximum(w.sum(), 1.0)
   acc = (jnp.argmax(logits, -1) == targets).astype(jnp.float32)
   return (ce * w).sum() / denom, (acc * w).sum() / denom
@@ -317,10 +330,11 @@ def token_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveC
     keep = jnp.repeat(batch["action_label_mask"], tokenizer.action_dim, axis=1)
     inputs = jnp.where(keep, inputs, tokenizer.mask_id)
   logits = apply_fn(params, batch, inputs)
-  loss, acc = masked_cross_entropy(logits, tokens, loss_mask, weights)
+  soft = tokenizer.soft_targets(batch["actions"], cfg.label_sigma) if cfg.label_sigma > 0 else None  # K-bin only
+  loss, acc = masked_cross_entropy(logits, tokens, loss_mask, weights, soft)
   total = loss
   if cfg.unmasked_loss_weight > 0 and decoder_for_objective(cfg.objective) == "diffusion":
-    unmasked, _ = masked_cross_entropy(logits, tokens, ~loss_mask, weights)
+    unmasked, _ = masked_cross_entropy(logits, tokens, ~loss_mask, weights, soft)
     total = loss + cfg.unmasked_loss_weight * unmasked
   metrics = {"loss": loss, "masked_token_accuracy": acc,
              "mask_ratio": loss_mask.astype(jnp.float32).mean()}

@@ -136,3 +136,39 @@ def test_corrupt_counts_and_distribution():
   assert bool(all_mask.all())
   with pytest.raises(ValueError, match=r"\[B, L\]"):
     masking.corrupt(tokens[0], jax.random.key(0), 256)
+
+
+def test_soft_targets_are_hl_gauss_around_the_continuous_bin_coordinate():
+  """HL-Gauss rows: sum 1, peak at the token's own bin, symmetric about a bin centre (an off-by-half
+  centre is not), the Gaussian's own bin masses, renormalized at the range's ends, one-hot grippers."""
+  import math
+  k = 256
+  tok = ActionTokenizer.from_stats(-np.ones(7), np.ones(7), binary_dims=(6,))
+  centre = lambda j: (j + 0.5) * 2.0 / k - 1.0
+  edge = lambda j: j * 2.0 / k - 1.0
+  rng = np.random.default_rng(0)
+  rand = rng.uniform(-1, 1, (3, 2, 7)).astype(np.float32)
+  rand[..., 6] = rng.choice([-1.0, 0.2, 1.0], (3, 2))
+  p = np.asarray(tok.soft_targets(rand, 2.0))
+  assert p.shape == (3, 14, k) and p.dtype == np.float32 and p.min() >= 0
+  np.testing.assert_allclose(p.sum(-1), 1.0, atol=1e-5)
+  ids = np.asarray(tok.tokenize_chunk(rand))
+  np.testing.assert_array_equal(p.argmax(-1), ids)
+  grip = np.arange(14) % 7 == 6                       # time-major: l = h * D + d
+  np.testing.assert_array_equal(p[:, grip], np.eye(k, dtype=np.float32)[ids[:, grip]])
+  # One row at a bin centre, one at a bin edge, one at +1 (clipped beyond it), sigma = 1.
+  a = np.zeros((1, 1, 7), np.float32)
+  a[0, 0, :5] = [centre(100), edge(60), 1.0, 1.7, centre(0)]
+  q = np.asarray(tok.soft_targets(a, 1.0))[0]
+  phi = lambda z: 0.5 * (1 + math.erf(z / math.sqrt(2)))
+  for m in range(6):
+    assert q[0, 100 - m] == pytest.approx(q[0, 100 + m], rel=1e-4, abs=1e-9)
+    assert q[1, 59 - m] == pytest.approx(q[1, 60 + m], rel=1e-4, abs=1e-9)
+    assert q[0, 100 + m] == pytest.approx(phi(m + 0.5) - phi(m - 0.5), rel=1e-4, abs=1e-7)
+  assert q[0].argmax() == 100 and q[0, 101] < q[0, 100]
+  # At +1 the Gaussian's upper half lies past the last bin: renormalized, it doubles.
+  assert q[2, k - 1] == pytest.approx(2 * (phi(0.0) - phi(-1.0)), rel=1e-4) and q[2].argmax() == k - 1
+  np.testing.assert_array_equal(q[3], q[2])
+  # At bin 0's centre the mass below 0 is renormalized away.
+  z = phi(0.5) - phi(-0.5) + sum(phi(m + 0.5) - phi(m - 0.5) for m in range(1, 8))
+  assert q[4, 0] == pytest.approx((phi(0.5) - phi(-0.5)) / z, rel=1e-4)

@@ -5,6 +5,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from ddvla_jax import decoding, train_step as ts
@@ -223,3 +224,60 @@ def test_labels_after_injected_noise_neither_supervise_nor_condition_the_diffusi
              loss(dict(_batch(prompts, moved, np.arange(8)), action_label_mask=every))) > 1e-3
   # All True is the same loss as no mask at all (clean demos train exactly as before).
   assert loss(dict(batch, action_label_mask=every)) == pytest.approx(loss(batch), rel=1e-6)
+
+
+def _table_loss_setup(seed=0):
+  """A one-table model (logits = a row per input token) and a batch whose non-binary actions lie
+  inside their bins (a tenth of a bin or more from an edge) and whose gripper is -1 / +1."""
+  tok = ActionTokenizer.from_stats(-np.ones(7), np.ones(7))
+  apply_fn = lambda params, batch, inputs, time=None: jnp.take(params["table"], inputs, axis=0)  # [B, L, K]
+  params = {"table": jax.random.normal(jax.random.key(seed), (tok.mask_id + 1, 256)) * 2.0}
+  rng = np.random.default_rng(seed)
+  u = rng.integers(0, 256, (4, H, 7)) + rng.uniform(0.1, 0.9, (4, H, 7))
+  actions = (u / 128.0 - 1.0).astype(np.float32)
+  actions[..., 6] = rng.choice([-1.0, 1.0], (4, H))
+  return tok, apply_fn, params, {"actions": jnp.asarray(actions)}
+
+
+def test_label_sigma_zero_is_the_integer_label_cross_entropy():
+  tok, apply_fn, params, batch = _table_loss_setup()
+  rng = jax.random.key(3)
+  for ocfg in (ts.ObjectiveConfig(), ts.ObjectiveConfig(objective="ar")):
+    loss, m = ts.loss_fn(params, apply_fn, batch, rng, tok, ocfg)
+    tokens = tok.tokenize_chunk(batch["actions"])
+    inputs, mask = ts.make_action_inputs(ocfg, tokens, rng, tok.mask_id)
+    ce = optax.softmax_cross_entropy_with_integer_labels(apply_fn(params, batch, inputs), tokens)
+    w = mask.astype(jnp.float32)
+    assert float(loss) == float((ce * w).sum() / jnp.maximum(w.sum(), 1.0)) == float(m["loss"])
+
+
+def test_label_sigma_soft_loss_tends_to_one_hot_and_weights_the_unmasked_term_alike():
+  tok, apply_fn, params, batch = _table_loss_setup()
+  rng = jax.random.key(3)
+  hard, mh = ts.loss_fn(params, apply_fn, batch, rng, tok, ts.ObjectiveConfig())
+  sharp, ms = ts.loss_fn(params, apply_fn, batch, rng, tok, ts.ObjectiveConfig(label_sigma=1e-3))
+  assert float(sharp) == pytest.approx(float(hard), abs=1e-5)
+  assert float(ms["masked_token_accuracy"]) == float(mh["masked_token_accuracy"])
+  # sigma = 2: -sum_k p_k log softmax_k on the masked positions, and the unmasked term on the same targets.
+  ocfg = ts.ObjectiveConfig(label_sigma=2.0, unmasked_loss_weight=0.5)
+  total, m = ts.loss_fn(params, apply_fn, batch, rng, tok, ocfg)
+  tokens = tok.tokenize_chunk(batch["actions"])
+  inputs, mask = ts.make_action_inputs(ocfg, tokens, rng, tok.mask_id)
+  logp = np.asarray(jax.nn.log_softmax(apply_fn(params, batch, inputs)))
+  p = np.asarray(tok.soft_targets(batch["actions"], 2.0))
+  ce = -(p * logp).sum(-1)
+  mask = np.asarray(mask)
+  assert float(m["loss"]) == pytest.approx(ce[mask].mean(), rel=1e-5)
+  assert float(total) == pytest.approx(ce[mask].mean() + 0.5 * ce[~mask].mean(), rel=1e-5)
+  assert abs(float(m["loss"]) - float(hard)) > 0.1
+
+
+def test_label_sigma_needs_k_bin_targets():
+  with pytest.raises(ValueError, match="label_sigma must be >= 0"):
+    ts.ObjectiveConfig(label_sigma=-1.0)
+  for objective in ("fast", "flow"):
+    with pytest.raises(ValueError, match=f"label_sigma=2.0 .*objective='{objective}'"):
+      ts.ObjectiveConfig(objective=objective, label_sigma=2.0)
+    ts.ObjectiveConfig(objective=objective)
+  for objective in ("diffusion", "parallel", "ar"):
+    ts.ObjectiveConfig(objective=objective, label_sigma=2.0)
