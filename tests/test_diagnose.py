@@ -94,6 +94,31 @@ def test_success_by_position_finds_the_body_that_decides_success(tmp_path):
   assert layout.main([str(tmp_path / "missing.json"), f"--out={tmp_path / 'o2'}"]) == 2
 
 
+def test_success_by_spot_shows_a_policy_that_always_goes_to_one_spot(tmp_path):
+  """Object: the target (item0) and three distractors are shuffled over four box spots per init. A policy
+  that succeeds only where item0 sits at the spot nearest the basket has all its successes in that spot's
+  row; in spatial every body keeps one spot per task, so no table is made there."""
+  from ddvla_jax.envs.suite import init_layout
+  from ddvla_jax.evaluation import layout
+  xy = lambda t, i: np.asarray(init_layout("object", t, i)["item0"][:2])
+  near = lambda t, i: abs(xy(t, i)[0] - 0.41) < 0.05 and abs(xy(t, i)[1] - 0.02) < 0.05
+  a = layout.analyse([_mjx_results(near, suite="object", tasks=(0, 3)), _mjx_results(near, suite="object", tasks=(0, 3))])
+  spots = a["by_spot"]["item0"]
+  assert len(spots) == 4, spots                          # four box spots, each holding the target ~a quarter of the time
+  assert sum(s["episodes"] for s in spots) == 2 * 2 * 50  # runs x tasks x inits
+  hit = [s for s in spots if s["successes"]]
+  assert len(hit) == 1 and hit[0]["rate"] == 1.0 and abs(hit[0]["xy"][0] - 0.41) < 0.02, spots
+  assert all(s["rate"] == 0.0 for s in spots if s is not hit[0])
+  assert "basket" not in a["by_spot"]                     # it only moves by the init noise
+  sp = layout.analyse([_mjx_results(lambda t, i: i % 2 == 0)])
+  assert sp["by_spot"] == {}
+  import json
+  f = str(tmp_path / "r.json")
+  json.dump(_mjx_results(near, suite="object", tasks=(0, 3)), open(f, "w"))
+  assert layout.main([f, f"--out={tmp_path / 'out'}"]) == 0
+  assert len(json.load(open(tmp_path / "out" / "by_position.json"))["by_spot"]["item0"]) == 4
+
+
 def test_visibility_projects_like_a_pinhole_and_finds_the_grasp_step():
   from ddvla_jax.evaluation import visibility
   # A camera at the origin looking down -z with identity axes; fovy 90 degrees: f = size / 2.

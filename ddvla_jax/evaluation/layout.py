@@ -8,7 +8,8 @@ trajectory succeeds only when the object it must grasp happens to sit near where
 goes. This module reads MJX results files of one suite and perturbation (runs that differ in a
 seed, or in the params evaluated), counts per (task, init) how many of them succeeded, and
 correlates that count with each body's displacement along x and y (`envs.suite.init_layout`, the
-same positions the env's tables hold). Writes DIR/by_position.json (per task: the body and axis
+same positions the env's tables hold); bodies shuffled over several spots (object) are also counted
+per spot. Writes DIR/by_position.json (per task: the body and axis
 whose displacement best predicts success, Pearson r, and every body's r) and DIR/by_position.png
 (per task: success against that displacement).
 """
@@ -61,8 +62,46 @@ def displacements(suite: str, task_id: int, init_ids: Sequence[int], perturbatio
   return out
 
 
+SPOT_RADIUS = 0.05  # m: init noise is +-1-2 cm, distinct base spots (object's four boxes) are >= 13 cm apart
+
+
+def by_spot(s: Dict[str, Any]) -> Dict[str, list]:
+  """Success per base spot of every body that some task places at more than one spot (object: the target
+  and its distractors are shuffled over four box spots per init; correlating with a displacement cannot
+  show that), from `successes_by_init`'s dict. -> {body: [{"xy" [2] mean position, "episodes", "successes",
+  "rate"}, ...] by x, then y}, over all its tasks and runs; bodies that keep one spot per task are left out."""
+  from ddvla_jax.envs.suite import init_layout
+  pos = {t: [init_layout(s["suite"], t, i, seed=0, perturbation=s["perturbation"]) for i in s["init_ids"]]
+         for t in s["task_ids"]}
+  out = {}
+  for body in sorted(pos[s["task_ids"][0]][0]):
+    spots: list = []  # [sum xy, n positions, episodes, successes]
+    shuffled = False
+    for t, row in zip(s["task_ids"], s["count"]):
+      seen = set()
+      for p, c in zip(pos[t], row):
+        xy = np.asarray(p[body][:2], float)
+        k = next((j for j, sp in enumerate(spots) if np.linalg.norm(sp[0] / sp[1] - xy) < SPOT_RADIUS), None)
+        if k is None:
+          spots.append([np.zeros(2), 0, 0, 0])
+          k = len(spots) - 1
+        sp = spots[k]
+        sp[0] = sp[0] + xy
+        sp[1] += 1
+        sp[2] += s["runs"]
+        sp[3] += int(c)
+        seen.add(k)
+      shuffled |= len(seen) > 1
+    if shuffled:
+      rows = [{"xy": (sp[0] / sp[1]).round(3).tolist(), "episodes": sp[2], "successes": sp[3],
+               "rate": sp[3] / sp[2]} for sp in spots]
+      out[body] = sorted(rows, key=lambda r: tuple(r["xy"]))
+  return out
+
+
 def analyse(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
-  """Per task: Pearson r between the success count and each body's displacement, the best one first."""
+  """Per task: Pearson r between the success count and each body's displacement, the best one first;
+  and `by_spot` for bodies shuffled over several spots."""
   s = successes_by_init(runs)
   tasks = []
   for row, tid, name in zip(s["count"], s["task_ids"], s["names"]):
@@ -76,7 +115,7 @@ def analyse(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
                   "count_by_init": row.tolist(),
                   "best_displacement_cm": (100 * disp[best]).round(3).tolist() if best else None})
   return {"suite": s["suite"], "perturbation": s["perturbation"], "runs": s["runs"], "init_ids": s["init_ids"],
-          "tasks": tasks}
+          "tasks": tasks, "by_spot": by_spot(s)}
 
 
 def figure(analysis: Dict[str, Any], path: str, title: str = "") -> None:
@@ -132,6 +171,9 @@ def main(argv=None) -> int:
   for t in analysis["tasks"]:
     r = "n/a" if t["r"] is None else f"{t['r']:+.2f}"
     print(f"task {t['task_id']:>2} {100 * t['success_rate']:5.1f}%  best {t['best'] or '-':<14} r {r}  {t['name']}")
+  for body, spots in analysis["by_spot"].items():
+    cells = ", ".join(f"({sp['xy'][0]:.2f}, {sp['xy'][1]:.2f}) {sp['successes']}/{sp['episodes']}" for sp in spots)
+    print(f"{body} by spot (x, y m): {cells}")
   print(f"wrote {args.out}/by_position.json and by_position.png")
   return 0
 
