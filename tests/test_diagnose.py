@@ -117,6 +117,7 @@ def test_success_by_spot_shows_a_policy_that_always_goes_to_one_spot(tmp_path):
   json.dump(_mjx_results(near, suite="object", tasks=(0, 3)), open(f, "w"))
   assert layout.main([f, f"--out={tmp_path / 'out'}"]) == 0
   assert len(json.load(open(tmp_path / "out" / "by_position.json"))["by_spot"]["item0"]) == 4
+  assert (tmp_path / "out" / "by_spot.png").stat().st_size > 10_000
 
 
 def test_visibility_projects_like_a_pinhole_and_finds_the_grasp_step():

@@ -11,7 +11,7 @@ correlates that count with each body's displacement along x and y (`envs.suite.i
 same positions the env's tables hold); bodies shuffled over several spots (object) are also counted
 per spot. Writes DIR/by_position.json (per task: the body and axis
 whose displacement best predicts success, Pearson r, and every body's r) and DIR/by_position.png
-(per task: success against that displacement).
+(per task: success against that displacement), and DIR/by_spot.png where bodies are shuffled.
 """
 from __future__ import annotations
 
@@ -152,6 +152,34 @@ def figure(analysis: Dict[str, Any], path: str, title: str = "") -> None:
   figures.save(fig, path)
 
 
+def spot_figure(analysis: Dict[str, Any], path: str, title: str = "") -> None:
+  """One panel per shuffled body: its spots at their table positions (x, y m), each a disc sized by
+  the episodes that put the body there and labelled with the success rate there."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  bodies = analysis["by_spot"]
+  fig, axes = plt.subplots(1, len(bodies), figsize=(3.2 * len(bodies), 3.2), squeeze=False)
+  top = max(max(sp["rate"] for sp in spots) for spots in bodies.values()) or 1.0  # one colour scale for all panels
+  for ax, (body, spots) in zip(axes[0], bodies.items()):
+    xy = np.array([sp["xy"] for sp in spots])
+    rate = np.array([sp["rate"] for sp in spots])
+    ax.scatter(xy[:, 1], xy[:, 0], s=[6 * sp["episodes"] for sp in spots], c=rate, cmap="viridis",
+               vmin=0, vmax=top, edgecolors="k")
+    for (x, y), sp in zip(xy, spots):
+      ax.annotate(f"{100 * sp['rate']:.0f}%\n{sp['successes']}/{sp['episodes']}", (y, x), ha="center",
+                  va="center", fontsize=7, xytext=(0, -22), textcoords="offset points")
+    pad = 0.08
+    ax.set_xlim(xy[:, 1].min() - pad, xy[:, 1].max() + pad)
+    ax.set_ylim(xy[:, 0].min() - pad, xy[:, 0].max() + pad)
+    ax.set_xlabel("y (m)", fontsize=8)
+    ax.set_ylabel("x (m)", fontsize=8)
+    ax.set_title(f"{body}: success by its spot", fontsize=9)
+    ax.grid(alpha=0.3)
+  fig.suptitle(title or f"MJX {analysis['suite']}: success by where each shuffled body stood", fontsize=10)
+  figures.save(fig, path)
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("results", nargs="+", help="MJX results.json files of one suite and perturbation")
@@ -168,6 +196,8 @@ def main(argv=None) -> int:
   with open(os.path.join(args.out, "by_position.json"), "w") as f:
     json.dump(analysis, f, indent=1)
   figure(analysis, os.path.join(args.out, "by_position.png"), args.title)
+  if analysis["by_spot"]:
+    spot_figure(analysis, os.path.join(args.out, "by_spot.png"), args.title)
   for t in analysis["tasks"]:
     r = "n/a" if t["r"] is None else f"{t['r']:+.2f}"
     print(f"task {t['task_id']:>2} {100 * t['success_rate']:5.1f}%  best {t['best'] or '-':<14} r {r}  {t['name']}")
