@@ -202,3 +202,29 @@ def test_init_layout_is_where_the_env_puts_every_body(suite, perturbation, seed)
     suite_lib.init_layout(suite, 0, 50)
   with pytest.raises(ValueError, match="task_id 10 out of range"):
     suite_lib.init_layout(suite, 10, 0)
+
+
+def test_failure_modes_name_the_first_unmet_clause(goal):
+  """Host-side, from first and last body positions: the bowl left where it stood is "untouched", moved
+  but not on the plate "moved_off_target", placed inside the clause's box "succeeded"; a drawer short of
+  its threshold "joint_short"."""
+  env, M = goal, suite_lib.FAILURE_MODES
+  bowl_task, drawer_task = env.task_id("put_bowl_on_plate"), env.task_id("open_middle_drawer")
+  kind, a, b, lo, hi = (np.asarray(x) for x in env._succ)
+  bowl, plate = env.body_id("bowl"), env.body_id("plate")
+  assert (kind[bowl_task, 0], a[bowl_task, 0], b[bowl_task, 0]) == (0, bowl, plate)
+  nb, nq = env.mj_model.nbody, env.mj_model.nq
+  x0 = np.zeros((5, nb, 3))
+  x0[:, bowl], x0[:, plate] = [0.5, 0.2, 0.03], [0.5, -0.1, 0.01]
+  x1, q1 = x0.copy(), np.zeros((5, nq))
+  x1[1, bowl] += [0.0, 0.0, 0.015]                                            # nudged less than MOVED_M
+  x1[2, bowl] = [0.5, 0.35, 0.03]                                             # carried away from the plate
+  x1[3, bowl] = x1[3, plate] + (lo[bowl_task, 0] + hi[bowl_task, 0]) / 2       # on the plate
+  tids = [bowl_task, bowl_task, bowl_task, bowl_task, drawer_task]
+  modes = env.failure_modes(tids, x0, x1, q1)
+  assert [M[m] for m in modes] == ["untouched", "untouched", "moved_off_target", "succeeded", "joint_short"]
+  j = a[drawer_task, 0]
+  q1[4, j] = lo[drawer_task, 0, 0] + 0.01                                       # pulled past its threshold
+  assert M[env.failure_modes(tids, x0, x1, q1)[4]] == "succeeded"
+  x1[3, bowl, 2] += 0.2                                                        # above the box: not on it
+  assert M[env.failure_modes(tids, x0, x1, q1)[3]] == "moved_off_target"

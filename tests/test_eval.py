@@ -39,6 +39,11 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
   assert r1["suite"] == "spatial" and r1["episodes"] == 4 and r1["checkpoint_step"] == 16
   assert [t["task_id"] for t in r1["tasks"]] == [0, 3]
   assert all(t["episodes"] == 2 and 0 <= t["successes"] <= 2 for t in r1["tasks"])
+  # How each failure ended (Env.failure_modes): every failed episode counted once, none "succeeded".
+  for t in r1["tasks"]:
+    assert set(t["failure_modes"]) == {"untouched", "moved_off_target", "joint_short"}, t
+    assert sum(t["failure_modes"].values()) == t["episodes"] - t["successes"], t
+  assert "\nfailed: untouched " in p.stdout, p.stdout[-800:]  # the printed table's last line
   assert r1["decoder"]["steps"] == 12 and r1["decoder"]["remask"] is True
   for key in ("seeds", "device", "date", "wall_time_s", "compile_time_s", "success_rate"):
     assert key in r1

@@ -75,6 +75,12 @@ def test_one_table_for_both_benchmarks():
   assert "(incomplete)" in format_table(dict(r, complete=False))
   assert "  step None  EMA params  " in format_table(dict(r, weights="ema")).splitlines()[0]
   assert "EMA" not in format_table(dict(r, weights="params")).splitlines()[0]
+  # MJX rows say how their failures ended: one summed line after the total.
+  modes = [{"untouched": 1, "moved_off_target": 0, "joint_short": 2}, {"untouched": 3, "moved_off_target": 1,
+                                                                       "joint_short": 0}]
+  rows = [dict(t, failure_modes=m) for t, m in zip(r["tasks"], modes)]
+  assert format_table(dict(mjx_like, tasks=rows)).splitlines()[-1] == \
+      "failed: untouched 4, moved off target 1, joint short 2"
 
 
 def test_both_clis_and_train_share_one_flag_set():

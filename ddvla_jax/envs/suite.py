@@ -20,6 +20,9 @@ from ddvla_jax.envs import robot, scene, tasks as tasks_lib
 
 PERTURBATIONS = ("lang", "vision", "layout")  # OOD perturbations (docs/mjx_envs.md); "+"-joinable
 ACTION_DIM = 7
+# Env.failure_modes: how an episode ended, and the displacement (m) that counts as an object having moved
+FAILURE_MODES = ("succeeded", "untouched", "moved_off_target", "joint_short")
+MOVED_M = 0.02
 PROPRIO_DIM = 8
 
 
@@ -142,6 +145,35 @@ class Env:
 
   def body_id(self, name):
     return self._bid[name]
+
+  def failure_modes(self, task_ids, init_xpos, xpos, qpos) -> np.ndarray:
+    """How each episode ended, from its first and last states (host numpy): task_ids [B], init_xpos /
+    xpos [B, nbody, 3] world body positions, qpos [B, nq] -> [B] indices into FAILURE_MODES.
+
+    The first success clause (in the task's order) that does not hold at the end decides: a
+    relative-position clause whose object never left its place (< MOVED_M in x, y and z) is
+    "untouched" (never grasped, or put back where it was), one whose object moved is
+    "moved_off_target" (grasped or pushed but not placed in the target box), a joint clause is
+    "joint_short" (drawer or knob not far enough). All clauses met: "succeeded"."""
+    kind, a, b, lo, hi = (np.asarray(x) for x in self._succ)
+    t = np.asarray(task_ids, np.int64).reshape(-1)
+    x0, x1, q = (np.asarray(v, np.float64) for v in (init_xpos, xpos, qpos))
+    n = np.arange(t.shape[0])
+    mode = np.zeros(t.shape, np.int32)                                          # succeeded
+    decided = np.zeros(t.shape, bool)
+    for c in range(kind.shape[1]):
+      k = kind[t, c]
+      ia, ib = np.where(k == 0, a[t, c], 0), np.where(k == 0, b[t, c], 0)    # body ids (rel clauses)
+      ja = np.where(k == 1, a[t, c], 0)                                      # qpos address (joint clauses)
+      rel = x1[n, ia] - x1[n, ib]
+      met_rel = np.all((rel >= lo[t, c]) & (rel <= hi[t, c]), -1)
+      met = np.where(k == 0, met_rel, np.where(k == 1, q[n, ja] > lo[t, c, 0], True))
+      moved = np.any(np.abs(x1[n, ia] - x0[n, ia]) >= MOVED_M, -1)
+      this = np.where(k == 0, np.where(moved, 2, 1), 3)
+      new = ~decided & ~met
+      mode = np.where(new, this, mode)
+      decided |= new
+    return mode
 
   def _build_inits(self):
     m = self.mj_model
@@ -444,7 +476,8 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   Finished episodes freeze (env.step keeps done envs unchanged). Returns a dict
   with success [B], done [B], steps [B], decode_failures [B] int32 (chunks
   planned for a running episode that did not decode; 0 for a plain policy),
-  state, and frames [T, B, V, H, W, 3] if asked; `film` (batch indices, static) returns
+  state, init_xpos [B, nbody, 3] (the reset state's body positions, for `Env.failure_modes`),
+  and frames [T, B, V, H, W, 3] if asked; `film` (batch indices, static) returns
   frames [T, len(film), V, H, W, 3] of those episodes only, so the filmed episodes are the
   scored ones and not a second rollout. `progress(step, done, success)` (host function,
   optional) is called at every policy query with the control step and the episodes finished
@@ -487,8 +520,10 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
     return (new, buf, failures), frames
 
   carry0 = (state, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
+  init_xpos = state.data.xpos
   (state, _, failures), frames = jax.lax.scan(body, carry0, jnp.arange(max_steps))
-  out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
+  out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state,
+             init_xpos=init_xpos)
   if rows is not None:
     out["frames"] = frames
   return out

@@ -142,13 +142,20 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   holder["bar"] = None
   failures = np.asarray(jax.device_get(out["decode_failures"]))                        # [N] int
   wall = time.perf_counter() - t0
+  from ddvla_jax.envs.suite import FAILURE_MODES
+  x0, x1, q1 = jax.device_get((out["init_xpos"], out["state"].data.xpos, out["state"].data.qpos))
+  modes = env.failure_modes(tids, x0, x1, q1)                                         # [N] FAILURE_MODES ids
   tasks = []
   for t in task_list:
     sel = tids == t
-    # success_by_init: per init state (ids 0..n-1), to check that success does not hinge on the index
+    lost = modes[sel & ~success]
+    # success_by_init: per init state (ids 0..n-1), to check that success does not hinge on the index;
+    # failure_modes: how the failed episodes ended (Env.failure_modes: the first success clause unmet)
     tasks.append(results_lib.task_row(t, env.task_names[t], instructions[int(np.argmax(sel))], success[sel],
                                       success_by_init=success[sel].astype(int).tolist(),
-                                      decode_failures=int(failures[sel].sum())))
+                                      decode_failures=int(failures[sel].sum()),
+                                      failure_modes={m: int((lost == k).sum()) for k, m in enumerate(FAILURE_MODES)
+                                                     if k > 0 or (lost == 0).any()}))
   result = {"benchmark": "mjx", "suite": suite, "perturbation": perturbation, "tasks": tasks,
             "success_rate": float(success.mean()), "episodes": int(len(success)),
             # chunks the codec could not decode (FAST; executed as its fallback): always 0 for the other heads

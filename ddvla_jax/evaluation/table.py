@@ -11,6 +11,7 @@ def format_table(result: Dict[str, Any]) -> str:
     task   success  instruction
        0    1/2     pick up the black bowl ...
      all    25.0%  (4 episodes, 3.1 s)
+    failed: untouched 2, moved off target 1, joint short 0   (MJX results: `failure_modes` per task)
   """
   head = f"suite {result['suite']}" + (f" / {result['perturbation']}" if result.get("perturbation") else "")
   head += f"  step {result['checkpoint_step']}" + ("  EMA params" if result.get("weights") == "ema" else "")
@@ -22,6 +23,12 @@ def format_table(result: Dict[str, Any]) -> str:
     lines.append(f"{t['task_id']:>4}  {t['successes']:>3}/{t['episodes']:<4}  {t['instruction']}")
   lines.append(f"{'all':>4}  {100 * result['success_rate']:6.1f}%  ({result['episodes']} episodes, "
                f"{float(result['wall_time_s']):.1f} s)")
+  if result["tasks"] and all("failure_modes" in t for t in result["tasks"]):  # MJX: how the failures ended
+    total: Dict[str, int] = {}
+    for t in result["tasks"]:
+      for m, n in t["failure_modes"].items():
+        total[m] = total.get(m, 0) + n
+    lines.append("failed: " + ", ".join(f"{m.replace('_', ' ')} {n}" for m, n in total.items()))
   return "\n".join(lines)
 
 
