@@ -221,10 +221,17 @@ def test_failure_modes_name_the_first_unmet_clause(goal):
   x1[2, bowl] = [0.5, 0.35, 0.03]                                             # carried away from the plate
   x1[3, bowl] = x1[3, plate] + (lo[bowl_task, 0] + hi[bowl_task, 0]) / 2       # on the plate
   tids = [bowl_task, bowl_task, bowl_task, bowl_task, drawer_task]
-  modes = env.failure_modes(tids, x0, x1, q1)
+  modes, miss = env.failure_modes(tids, x0, x1, q1)
   assert [M[m] for m in modes] == ["untouched", "untouched", "moved_off_target", "succeeded", "joint_short"]
+  # The distance from the clause's box: the carried bowl sits 0.45 m along y from the plate.
+  rel = x1[2, bowl] - x1[2, plate]
+  gap = np.maximum(rel - hi[bowl_task, 0], 0) + np.maximum(lo[bowl_task, 0] - rel, 0)
+  assert miss[2] == pytest.approx(np.linalg.norm(gap)) and 0.3 < miss[2] < 0.5
+  assert np.isnan(miss[3]) and np.isnan(miss[4]) and miss[0] > 0
   j = a[drawer_task, 0]
-  q1[4, j] = lo[drawer_task, 0, 0] + 0.01                                       # pulled past its threshold
-  assert M[env.failure_modes(tids, x0, x1, q1)[4]] == "succeeded"
-  x1[3, bowl, 2] += 0.2                                                        # above the box: not on it
-  assert M[env.failure_modes(tids, x0, x1, q1)[3]] == "moved_off_target"
+  q1[4, j] = lo[drawer_task, 0, 0] + 0.01                                     # pulled past its threshold
+  assert M[env.failure_modes(tids, x0, x1, q1)[0][4]] == "succeeded"
+  x1[3, bowl, 2] += 0.2                                                        # 0.2 m above the box's centre
+  modes, miss = env.failure_modes(tids, x0, x1, q1)
+  assert M[modes[3]] == "moved_off_target"
+  assert miss[3] == pytest.approx(0.2 - (hi[bowl_task, 0, 2] - lo[bowl_task, 0, 2]) / 2)

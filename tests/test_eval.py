@@ -43,6 +43,10 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
   for t in r1["tasks"]:
     assert set(t["failure_modes"]) == {"untouched", "moved_off_target", "joint_short"}, t
     assert sum(t["failure_modes"].values()) == t["episodes"] - t["successes"], t
+    assert [m == "succeeded" for m in t["failure_by_init"]] == [bool(s) for s in t["success_by_init"]], t
+    moved = t["failure_modes"]["moved_off_target"]
+    assert (t["miss_cm_quartiles"] is None) == (moved == 0), t
+    assert moved == 0 or 0 < t["miss_cm_quartiles"][0] <= t["miss_cm_quartiles"][2], t
   assert "\nfailed: untouched " in p.stdout, p.stdout[-800:]  # the printed table's last line
   assert r1["decoder"]["steps"] == 12 and r1["decoder"]["remask"] is True
   for key in ("seeds", "device", "date", "wall_time_s", "compile_time_s", "success_rate"):

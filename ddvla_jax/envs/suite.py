@@ -146,9 +146,11 @@ class Env:
   def body_id(self, name):
     return self._bid[name]
 
-  def failure_modes(self, task_ids, init_xpos, xpos, qpos) -> np.ndarray:
+  def failure_modes(self, task_ids, init_xpos, xpos, qpos):
     """How each episode ended, from its first and last states (host numpy): task_ids [B], init_xpos /
-    xpos [B, nbody, 3] world body positions, qpos [B, nq] -> [B] indices into FAILURE_MODES.
+    xpos [B, nbody, 3] world body positions, qpos [B, nq] -> (mode [B] int indices into FAILURE_MODES,
+    miss [B] float m: how far the deciding position clause's object is from its target box, NaN where
+    no position clause decides).
 
     The first success clause (in the task's order) that does not hold at the end decides: a
     relative-position clause whose object never left its place (< MOVED_M in x, y and z) is
@@ -160,6 +162,7 @@ class Env:
     x0, x1, q = (np.asarray(v, np.float64) for v in (init_xpos, xpos, qpos))
     n = np.arange(t.shape[0])
     mode = np.zeros(t.shape, np.int32)                                          # succeeded
+    miss = np.full(t.shape, np.nan)
     decided = np.zeros(t.shape, bool)
     for c in range(kind.shape[1]):
       k = kind[t, c]
@@ -172,8 +175,10 @@ class Env:
       this = np.where(k == 0, np.where(moved, 2, 1), 3)
       new = ~decided & ~met
       mode = np.where(new, this, mode)
+      out = np.maximum(lo[t, c] - rel, 0.0) + np.maximum(rel - hi[t, c], 0.0)  # per axis, 0 inside the box
+      miss = np.where(new & (k == 0), np.linalg.norm(out, axis=-1), miss)
       decided |= new
-    return mode
+    return mode, miss
 
   def _build_inits(self):
     m = self.mj_model
