@@ -481,8 +481,8 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   Finished episodes freeze (env.step keeps done envs unchanged). Returns a dict
   with success [B], done [B], steps [B], decode_failures [B] int32 (chunks
   planned for a running episode that did not decode; 0 for a plain policy),
-  state, init_xpos [B, nbody, 3] (the reset state's body positions, for `Env.failure_modes`),
-  and frames [T, B, V, H, W, 3] if asked; `film` (batch indices, static) returns
+  state, init_xpos [B, nbody, 3] (the reset state's body positions, for `Env.failure_modes`; absent for
+  an env whose state has no MJX data), and frames [T, B, V, H, W, 3] if asked; `film` (batch indices, static) returns
   frames [T, len(film), V, H, W, 3] of those episodes only, so the filmed episodes are the
   scored ones and not a second rollout. `progress(step, done, success)` (host function,
   optional) is called at every policy query with the control step and the episodes finished
@@ -525,10 +525,12 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
     return (new, buf, failures), frames
 
   carry0 = (state, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
-  init_xpos = state.data.xpos
+  # The reset body positions, for Env.failure_modes (env-like test doubles without MJX data have none).
+  init_xpos = getattr(getattr(state, "data", None), "xpos", None)
   (state, _, failures), frames = jax.lax.scan(body, carry0, jnp.arange(max_steps))
-  out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state,
-             init_xpos=init_xpos)
+  out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
+  if init_xpos is not None:
+    out["init_xpos"] = init_xpos
   if rows is not None:
     out["frames"] = frames
   return out
