@@ -161,7 +161,9 @@ class Env:
     t = np.asarray(task_ids, np.int64).reshape(-1)
     x0, x1, q = (np.asarray(v, np.float64) for v in (init_xpos, xpos, qpos))
     n = np.arange(t.shape[0])
-    mode = np.zeros(t.shape, np.int32)                                          # succeeded
+    untouched, moved_off, joint_short = (FAILURE_MODES.index(m) for m in ("untouched", "moved_off_target",
+                                                                          "joint_short"))
+    mode = np.full(t.shape, FAILURE_MODES.index("succeeded"), np.int32)
     miss = np.full(t.shape, np.nan)
     decided = np.zeros(t.shape, bool)
     for c in range(kind.shape[1]):
@@ -172,7 +174,7 @@ class Env:
       met_rel = np.all((rel >= lo[t, c]) & (rel <= hi[t, c]), -1)
       met = np.where(k == 0, met_rel, np.where(k == 1, q[n, ja] > lo[t, c, 0], True))
       moved = np.any(np.abs(x1[n, ia] - x0[n, ia]) >= MOVED_M, -1)
-      this = np.where(k == 0, np.where(moved, 2, 1), 3)
+      this = np.where(k == 0, np.where(moved, moved_off, untouched), joint_short)
       new = ~decided & ~met
       mode = np.where(new, this, mode)
       out = np.maximum(lo[t, c] - rel, 0.0) + np.maximum(rel - hi[t, c], 0.0)  # per axis, 0 inside the box

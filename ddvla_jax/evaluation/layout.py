@@ -48,11 +48,17 @@ def successes_by_init(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
           "names": [t["name"] for t in first["tasks"]], "count": count, "runs": len(runs)}
 
 
-def displacements(suite: str, task_id: int, init_ids: Sequence[int], perturbation=None) -> Dict[str, np.ndarray]:
-  """'body.axis' -> [N] displacement (m) of that body from its mean over `init_ids`, for the bodies whose
-  position varies between inits (the eval tables: env seed 0)."""
+def init_positions(s: Dict[str, Any]) -> Dict[int, list]:
+  """task id -> [N] init layouts (body name -> world position [3]) of `successes_by_init`'s dict, as the
+  eval tables (env seed 0) place them: computed once for `displacements` and `by_spot`."""
   from ddvla_jax.envs.suite import init_layout
-  pos = [init_layout(suite, task_id, i, seed=0, perturbation=perturbation) for i in init_ids]
+  return {t: [init_layout(s["suite"], t, i, seed=0, perturbation=s["perturbation"]) for i in s["init_ids"]]
+          for t in s["task_ids"]}
+
+
+def displacements(pos: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
+  """'body.axis' -> [N] displacement (m) of that body from its mean over one task's init layouts `pos`
+  (`init_positions`), for the bodies whose position varies between inits."""
   out = {}
   for name in sorted(pos[0]):
     for k, ax in enumerate(AXES):
@@ -65,14 +71,11 @@ def displacements(suite: str, task_id: int, init_ids: Sequence[int], perturbatio
 SPOT_RADIUS = 0.05  # m: init noise is +-1-2 cm, distinct base spots (object's four boxes) are >= 13 cm apart
 
 
-def by_spot(s: Dict[str, Any]) -> Dict[str, list]:
+def by_spot(s: Dict[str, Any], pos: Dict[int, list]) -> Dict[str, list]:
   """Success per base spot of every body that some task places at more than one spot (object: the target
   and its distractors are shuffled over four box spots per init; correlating with a displacement cannot
-  show that), from `successes_by_init`'s dict. -> {body: [{"xy" [2] mean position, "episodes", "successes",
+  show that), from `successes_by_init`'s dict and its `init_positions`. -> {body: [{"xy" [2] mean position, "episodes", "successes",
   "rate"}, ...] by x, then y}, over all its tasks and runs; bodies that keep one spot per task are left out."""
-  from ddvla_jax.envs.suite import init_layout
-  pos = {t: [init_layout(s["suite"], t, i, seed=0, perturbation=s["perturbation"]) for i in s["init_ids"]]
-         for t in s["task_ids"]}
   out = {}
   for body in sorted(pos[s["task_ids"][0]][0]):
     spots: list = []  # [sum xy, n positions, episodes, successes]
@@ -103,9 +106,10 @@ def analyse(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
   """Per task: Pearson r between the success count and each body's displacement, the best one first;
   and `by_spot` for bodies shuffled over several spots."""
   s = successes_by_init(runs)
+  pos = init_positions(s)
   tasks = []
   for row, tid, name in zip(s["count"], s["task_ids"], s["names"]):
-    disp = displacements(s["suite"], tid, s["init_ids"], s["perturbation"])
+    disp = displacements(pos[tid])
     # An all-success or all-failure task has no variance to explain: r is undefined, not 0.
     rs = {k: (float(np.corrcoef(v, row)[0, 1]) if row.std() > 0 else None) for k, v in disp.items()}
     ranked = sorted((k for k in rs if rs[k] is not None), key=lambda k: -abs(rs[k]))
@@ -115,7 +119,7 @@ def analyse(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
                   "count_by_init": row.tolist(),
                   "best_displacement_cm": (100 * disp[best]).round(3).tolist() if best else None})
   return {"suite": s["suite"], "perturbation": s["perturbation"], "runs": s["runs"], "init_ids": s["init_ids"],
-          "tasks": tasks, "by_spot": by_spot(s)}
+          "tasks": tasks, "by_spot": by_spot(s, pos)}
 
 
 def figure(analysis: Dict[str, Any], path: str, title: str = "") -> None:
