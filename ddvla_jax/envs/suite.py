@@ -469,7 +469,7 @@ def make_env(suite: str, perturbation: str | None = None, image_size: int = 128,
 
 def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int = 8,
             replan: int | None = None, max_steps: int | None = None, return_frames: bool = False,
-            progress: Callable | None = None, film: Sequence[int] | None = None):
+            progress: Callable | None = None, film: Sequence[int] | None = None, trace: bool = False):
   """Runs policy + env for max_steps control steps inside one lax.scan.
 
   policy_fn(obs, keys) -> actions [B, chunk, 7], or (actions, decoded [B] bool)
@@ -489,6 +489,11 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   scored ones and not a second rollout. `progress(step, done, success)` (host function,
   optional) is called at every policy query with the control step and the episodes finished
   and succeeded so far (`jax.debug.callback`: a long batched eval shows it is moving).
+  `trace` (off by default: the program and its outputs are then unchanged) adds `trace`, per-step
+  arrays stacked over the scan: action [T, B, 7] (the action executed at step t; [..., 6] > 0
+  commands the gripper closed) and, where the env has them, proprio [T, B, 8] (after the step: grip
+  site, axis-angle, the two finger joints) and xpos [T, B, nbody, 3] (every body after the step);
+  a finished episode's rows after `steps` repeat its frozen state (evaluation/grasp_trace.py reads it).
   """
   replan = chunk if replan is None else int(replan)
   if not 1 <= replan <= chunk:
@@ -522,17 +527,27 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
     if progress is not None:
       jax.lax.cond(t % replan == 0, lambda: jax.debug.callback(progress, t, state.done.sum(), state.success.sum()),
                    lambda: None)
-    new = env.step(state, buf[:, t % replan])
+    action = buf[:, t % replan]
+    new = env.step(state, action)
     frames = None if rows is None else new.obs["images"][rows]
-    return (new, buf, failures), frames
+    step_trace = None
+    if trace:
+      step_trace = dict(action=action)
+      if "proprio" in new.obs:
+        step_trace["proprio"] = new.obs["proprio"]
+      if getattr(new, "data", None) is not None:
+        step_trace["xpos"] = new.data.xpos
+    return (new, buf, failures), (frames, step_trace)
 
   carry0 = (state, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
   # The reset body positions, for Env.failure_modes (env-like test doubles without MJX data have none).
   init_xpos = getattr(getattr(state, "data", None), "xpos", None)
-  (state, _, failures), frames = jax.lax.scan(body, carry0, jnp.arange(max_steps))
+  (state, _, failures), (frames, step_trace) = jax.lax.scan(body, carry0, jnp.arange(max_steps))
   out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
   if init_xpos is not None:
     out["init_xpos"] = init_xpos
   if rows is not None:
     out["frames"] = frames
+  if trace:
+    out["trace"] = step_trace
   return out
