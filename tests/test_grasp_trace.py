@@ -246,3 +246,11 @@ def test_mjx_rollout_trace_off_is_the_same_rollout_and_on_tracks_the_bodies():
   fingers = tr["proprio"][:, :, 6:8].sum(-1)                  # open at 0.08; closing after step 2
   assert fingers[1].min() > 0.07 and fingers[3].max() < fingers[1].min() - 0.01
   assert tr["proprio"][-1, 0, 2] < tr["proprio"][0, 0, 2] - 0.02  # the grip site went down
+
+
+def test_cli_refuses_a_decode_setting_without_a_value_in_one_line(tmp_path, capsys):
+  # --decode takes the eval's FIELD=VALUE syntax; a bare word is a one-line error, before any checkpoint loads.
+  rc = gt.main(["--workdir", str(tmp_path / "none"), "--decode", "argmax", "--out", str(tmp_path / "o")])
+  err = capsys.readouterr().err
+  assert rc == 2 and "FIELD=VALUE" in err and "argmax" in err and len(err.strip().splitlines()) == 1
+  assert not (tmp_path / "o").exists()

@@ -352,6 +352,8 @@ def main(argv=None) -> int:
                  "whose outcome this rollout reproduces")
   p.add_argument("--out", required=True, help="folder for grasp_trace.json and grasp_trace.png")
   p.add_argument("--save_trace", default=None, help="also write the rollout and its trace to this .npz")
+  p.add_argument("--decode", action="append", default=[], help="a decoder setting FIELD=VALUE, repeatable, as "
+                 "the eval's --decode (e.g. tau0=0 for argmax): trace the eval run with those settings")
   p.add_argument("--from_trace", default=None, help="classify a --save_trace file again (no rollout, no "
                  "checkpoint; its suite and run metadata come from the file)")
   args = p.parse_args(argv)
@@ -372,7 +374,9 @@ def main(argv=None) -> int:
       from ddvla_jax import envs
       r["env"] = envs.make_env(meta.get("suite", args.suite), render=False)
     else:
-      policy = CheckpointPolicy(args.workdir, args.step, (), args.weights)()
+      from ddvla_jax.serve import decode_changes  # the eval's and the server's --decode syntax
+      decode = tuple(sorted(decode_changes(args.decode).items()))
+      policy = CheckpointPolicy(args.workdir, args.step, decode, args.weights)()
       from ddvla_jax.envs.tasks import get_suite
       tasks = parse_task_ids(args.tasks) or list(range(len(get_suite(args.suite).tasks)))
   except (EvalError, OSError, ValueError) as e:
@@ -382,6 +386,7 @@ def main(argv=None) -> int:
     r = traced_rollout(policy, args.suite, tasks, args.episodes_per_task, args.seed)
     meta = dict(suite=args.suite, workdir=os.path.abspath(args.workdir), checkpoint_step=policy.step,
                 weights=policy.weights, seed=args.seed, episodes_per_task=args.episodes_per_task,
+                decode=dict(decode),
                 device=device_name(), wall_time_s=r["wall_time_s"], compile_time_s=r["compile_time_s"],
                 date=datetime.date.today().isoformat())
     if args.save_trace:
