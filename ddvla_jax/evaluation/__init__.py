@@ -12,6 +12,9 @@
   mjx.py       batched MJX evaluation (`python -m ddvla_jax.eval`)
   libero.py    real LIBERO / LIBERO-PRO evaluation with resume (`python -m ddvla_jax.eval_libero`)
   layout.py    success per init state against where the objects were (`python -m ddvla_jax.evaluation.layout`)
+  visibility.py  what a blind replay of the mean trajectory wins (`python -m ddvla_jax.evaluation.visibility`)
+  grasp_trace.py how a moved object was lost between grasp and target, from a per-step trace
+               (`python -m ddvla_jax.evaluation.grasp_trace`)
 
 The LIBERO episode loop and protocol live beside the env adapter, in
 `ddvla_jax/envs/libero_episodes.py`.
