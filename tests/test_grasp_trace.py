@@ -254,3 +254,17 @@ def test_cli_refuses_a_decode_setting_without_a_value_in_one_line(tmp_path, caps
   err = capsys.readouterr().err
   assert rc == 2 and "FIELD=VALUE" in err and "argmax" in err and len(err.strip().splitlines()) == 1
   assert not (tmp_path / "o").exists()
+
+
+def test_cli_makes_its_output_folders_before_the_rollout(tmp_path, monkeypatch):
+  # A --save_trace in a folder that does not exist yet once failed after a 15-minute rollout (nothing
+  # saved): both folders are made before the policy loads, so a bad path fails at once.
+  made = {}
+
+  def stop(*a, **k):  # the checkpoint load: record what exists by then, and stop there
+    made.update(out=(tmp_path / "o").is_dir(), trace=(tmp_path / "t").is_dir())
+    raise ValueError("stop")
+
+  monkeypatch.setattr("ddvla_jax.evaluation.policies.CheckpointPolicy.__call__", stop)
+  rc = gt.main(["--workdir", str(tmp_path), "--out", str(tmp_path / "o"), "--save_trace", str(tmp_path / "t" / "x.npz")])
+  assert rc == 2 and made == {"out": True, "trace": True}

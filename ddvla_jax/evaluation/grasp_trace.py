@@ -367,6 +367,12 @@ def main(argv=None) -> int:
   from ddvla_jax.hardware import device_name
   compile_cache.enable()
   try:
+    from ddvla_jax.serve import decode_changes  # the eval's and the server's --decode syntax
+    decode = tuple(sorted(decode_changes(args.decode).items()))
+    # The folders before anything slow: a path that cannot be written fails now, not after the rollout.
+    for d in (args.out, os.path.dirname(args.save_trace or "")):
+      if d:
+        os.makedirs(d, exist_ok=True)
     ref = results_lib.read_results(args.results) if args.results else None
     if args.from_trace:
       r = load_trace(args.from_trace)
@@ -374,8 +380,6 @@ def main(argv=None) -> int:
       from ddvla_jax import envs
       r["env"] = envs.make_env(meta.get("suite", args.suite), render=False)
     else:
-      from ddvla_jax.serve import decode_changes  # the eval's and the server's --decode syntax
-      decode = tuple(sorted(decode_changes(args.decode).items()))
       policy = CheckpointPolicy(args.workdir, args.step, decode, args.weights)()
       from ddvla_jax.envs.tasks import get_suite
       tasks = parse_task_ids(args.tasks) or list(range(len(get_suite(args.suite).tasks)))
