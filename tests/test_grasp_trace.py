@@ -167,6 +167,17 @@ def test_diagnose_counts_moved_off_target_failures_per_task(spatial):
   assert "slipped" in gt.report(diag)
   ref = {"tasks": [{"task_id": 0, "failure_by_init": ["moved_off_target", "moved_off_target", "untouched"]}]}
   assert gt.agreement(diag, ref) == {"episodes_compared": 3, "episodes_same": 2}
+  assert "turns_up_by_chunk_step" not in diag                  # no chunk given: no phase table
+  # The slipping bowl's z command: down, then up at step 24 (a new chunk of 8) and at 29 (inside one),
+  # both between its lift (10) and its loss (40); one more turn after the loss is not counted.
+  z = np.full(T, -0.5)
+  z[24:27], z[29:31], z[50:52] = 1.0, 1.0, 1.0
+  action[:, 0, 2] = z
+  diag = gt.diagnose(env, tids, iids, success, steps, init, np.zeros((3, env.mj_model.nq)),
+                     {"xpos": xpos, "proprio": proprio, "action": action}, chunk=8)
+  assert diag["episodes"][0]["z_turns_up"] == [24, 29]
+  assert diag["turns_up_by_chunk_step"] == {"chunk": 8, "lost": [1, 0, 0, 0, 0, 1, 0, 0], "succeeded": [0] * 8}
+  assert "z turns up by step of the 8-action chunk" in gt.report(diag)
 
 
 @flax.struct.dataclass
@@ -268,3 +279,15 @@ def test_cli_makes_its_output_folders_before_the_rollout(tmp_path, monkeypatch):
   monkeypatch.setattr("ddvla_jax.evaluation.policies.CheckpointPolicy.__call__", stop)
   rc = gt.main(["--workdir", str(tmp_path), "--out", str(tmp_path / "o"), "--save_trace", str(tmp_path / "t" / "x.npz")])
   assert rc == 2 and made == {"out": True, "trace": True}
+
+
+def test_turns_up_finds_descent_to_rise_steps_and_their_chunk_phase():
+  z = np.full(40, -0.5)
+  z[8:12] = 1.0          # turns up at 8 (a new chunk of 8) ...
+  z[21:24] = 0.5         # ... and at 21 (inside a chunk)
+  z[30:33] = 0.2         # a slow rise under TURN_UP is no turn
+  z[35] = 0.0; z[36] = 1.0   # a pause first: from 0.0, not descending, no turn
+  assert gt.turns_up(z).tolist() == [8, 21]
+  assert gt.turns_up(z, start=8).tolist() == [21]       # only after the start step
+  assert gt.turns_up(z, stop=21).tolist() == [8]
+  assert (gt.turns_up(z) % 8).tolist() == [0, 5]

@@ -67,6 +67,10 @@ SETTLE_STEPS = 10
 NEAR_M = 0.03
 # z_reversals: a grip-site step under 3 mm in z is a pause, not a direction (the arm moves ~2 cm a step).
 REVERSAL_M = 0.003
+# A turn up of the commanded z (`turns_up`): from below TURN_DOWN (descending; the expert's slowest
+# descent command is about -0.2) at one step to above TURN_UP (a deliberate rise) at the next.
+TURN_DOWN = -0.1
+TURN_UP = 0.3
 
 
 def box_xy_distance(obj_xy, ref_xy, lo, hi) -> np.ndarray:
@@ -80,6 +84,14 @@ def z_reversals(z) -> int:
   """How often a height track [T] turns between going up and going down (steps moving < REVERSAL_M ignored)."""
   dz = np.diff(np.asarray(z, np.float64))
   return int(np.sum(np.diff(np.sign(dz[np.abs(dz) > REVERSAL_M])) != 0))
+
+
+def turns_up(z_cmd, start: int = 0, stop: Optional[int] = None) -> np.ndarray:
+  """The steps t in (start, stop) where the commanded z [T] turns from descending (< TURN_DOWN at t - 1)
+  to rising (> TURN_UP at t). A step's chunk phase is t % chunk: 0 is the first action of a new chunk."""
+  z = np.asarray(z_cmd, np.float64)[:stop]
+  t = np.arange(max(start, 0) + 1, z.shape[0])
+  return t[(z[t - 1] < TURN_DOWN) & (z[t] > TURN_UP)]
 
 
 def _first(mask) -> Optional[int]:
@@ -167,13 +179,17 @@ def _target_clause(env, task_id: int, x1=None) -> tuple:
   return None
 
 
-def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace) -> Dict[str, Any]:
+def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace, chunk: Optional[int] = None) -> Dict[str, Any]:
   """Every failed moved-off-target episode of a traced rollout classified (`classify_episode`).
 
   tids, iids, success, steps [B]; init_xpos [B, nbody, 3]; qpos [B, nq] the final state's; trace:
   rollout(trace=True)'s dict as numpy ([T, B, ...]). -> {"tasks": [per task: episodes, successes,
   failure_modes, loss_modes counts, failure_by_init as the eval writes it], "episodes": [one record per
-  classified episode], "loss_modes": summed counts, "loss_details": summed `LOSS_DETAILS` counts}."""
+  classified episode], "loss_modes": summed counts, "loss_details": summed `LOSS_DETAILS` counts}; with
+  `chunk` (the actions executed per policy call) also "turns_up_by_chunk_step": how many `turns_up` of
+  the commanded z fall on each step of a chunk [chunk], from the lift to the loss of the classified
+  episodes ("lost") and from the lift to the success of the successes ("succeeded"): a turn decided
+  by a new chunk lands on step 0, one inside a chunk's own motion elsewhere."""
   from ddvla_jax.envs.suite import FAILURE_MODES
   xpos, proprio, action = (np.asarray(trace[k]) for k in ("xpos", "proprio", "action"))
   tids, success, steps = np.asarray(tids), np.asarray(success, bool), np.asarray(steps)
@@ -197,6 +213,8 @@ def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace) -> Dict[st
       details["held_over_box_low_closed"] += (rec.get("over_box_steps", 0) > 0 and not rec["open_over_box"]
                                             and rec["min_cm_above_box"] < 100 * NEAR_M)
       details["rose_from_over_box"] += (rec.get("z_cmd_after_lowest") or 0.0) > 0
+      if chunk and rec["t_lift"] is not None:
+        rec["z_turns_up"] = turns_up(action[:n, i, 2], rec["t_lift"], rec["t_loss"]).tolist()
       records.append({"task_id": int(t), "init_id": int(iids[i]), **rec})
     lost = modes[sel & ~success]
     tasks.append({"task_id": int(t), "name": env.task_names[int(t)], "episodes": int(sel.sum()),
@@ -214,13 +232,20 @@ def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace) -> Dict[st
     obj = clause[0]
     t_lift = _first(xpos[:steps[i], i, obj, 2] - init_xpos[i, obj, 2] > LIFT_M)
     if t_lift is not None:
-      carry.append((int(steps[i]) - t_lift, z_reversals(proprio[t_lift:steps[i], i, 2])))
+      carry.append((int(steps[i]) - t_lift, z_reversals(proprio[t_lift:steps[i], i, 2]),
+                    turns_up(action[:steps[i], i, 2], t_lift)))
   summed = {m: sum(r["loss_details"][m] for r in tasks) for m in LOSS_DETAILS}
   succ = {"lifted": len(carry)}
   if carry:
     succ.update({f"{k}_quartiles": np.percentile([c[j] for c in carry], [25, 50, 75]).tolist()
                  for j, k in enumerate(("carry_steps", "z_reversals"))})
-  return {"tasks": tasks, "episodes": records, "loss_modes": total, "loss_details": summed, "successes": succ}
+  out = {"tasks": tasks, "episodes": records, "loss_modes": total, "loss_details": summed, "successes": succ}
+  if chunk:
+    phase = lambda ts: np.bincount(np.asarray(ts, np.int64) % chunk, minlength=chunk).tolist()
+    out["turns_up_by_chunk_step"] = {
+        "chunk": int(chunk), "lost": phase([u for r in records for u in r.get("z_turns_up", [])]),
+        "succeeded": phase([u for c in carry for u in c[2]])}
+  return out
 
 
 def traced_rollout(policy, suite: str, task_ids: Sequence[int], episodes_per_task: int = 50, seed: int = 0,
@@ -251,7 +276,7 @@ def traced_rollout(policy, suite: str, task_ids: Sequence[int], episodes_per_tas
   return {"env": env, "tids": tids, "iids": iids, "success": np.asarray(out["success"]),
           "steps": np.asarray(out["steps"]), "init_xpos": np.asarray(out["init_xpos"]),
           "qpos": np.asarray(out["state"].data.qpos),
-          "trace": {k: np.asarray(v) for k, v in out["trace"].items()},
+          "trace": {k: np.asarray(v) for k, v in out["trace"].items()}, "chunk": int(policy.horizon),
           "compile_time_s": compile_s, "wall_time_s": time.perf_counter() - t0}
 
 
@@ -335,6 +360,10 @@ def report(diag: Dict[str, Any]) -> str:
     s = diag["successes"]
     rows.append(f"successes lifted {s['lifted']}: lift to success {s['carry_steps_quartiles'][1]:.0f} steps, "
                 f"{s['z_reversals_quartiles'][1]:.0f} z reversals (medians)")
+  if "turns_up_by_chunk_step" in diag:
+    c = diag["turns_up_by_chunk_step"]
+    rows.append(f"z turns up by step of the {c['chunk']}-action chunk (0 = a new chunk's first action): "
+                f"lost {c['lost']}, succeeded {c['succeeded']}")
   return "\n".join(rows)
 
 
@@ -354,6 +383,8 @@ def main(argv=None) -> int:
   p.add_argument("--save_trace", default=None, help="also write the rollout and its trace to this .npz")
   p.add_argument("--decode", action="append", default=[], help="a decoder setting FIELD=VALUE, repeatable, as "
                  "the eval's --decode (e.g. tau0=0 for argmax): trace the eval run with those settings")
+  p.add_argument("--chunk", type=int, default=None, help="actions per policy call, for a --from_trace file saved "
+                 "without it (the policy's horizon; rollouts record it): counts the z command's turns by chunk step")
   p.add_argument("--from_trace", default=None, help="classify a --save_trace file again (no rollout, no "
                  "checkpoint; its suite and run metadata come from the file)")
   args = p.parse_args(argv)
@@ -390,12 +421,12 @@ def main(argv=None) -> int:
     r = traced_rollout(policy, args.suite, tasks, args.episodes_per_task, args.seed)
     meta = dict(suite=args.suite, workdir=os.path.abspath(args.workdir), checkpoint_step=policy.step,
                 weights=policy.weights, seed=args.seed, episodes_per_task=args.episodes_per_task,
-                decode=dict(decode),
+                decode=dict(decode), chunk=r["chunk"],
                 device=device_name(), wall_time_s=r["wall_time_s"], compile_time_s=r["compile_time_s"],
                 date=datetime.date.today().isoformat())
     if args.save_trace:
       save_trace(args.save_trace, r, meta)
-  diag = diagnose(r["env"], *(r[k] for k in TRACE_KEYS))
+  diag = diagnose(r["env"], *(r[k] for k in TRACE_KEYS), chunk=args.chunk or meta.get("chunk"))
   if ref is not None:
     diag["agreement_with_results"] = dict(agreement(diag, ref), file=args.results)
   diag.update(meta, success_rate=float(np.mean(r["success"])),
