@@ -77,7 +77,8 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.model.horizon = 8
   c.model.proprio = True
   c.model.film = False
-  c.model.attention = "prefix_causal_actions_bidirectional"  # the one owner; the ar objective makes it causal
+  c.model.attention = "prefix_causal_actions_bidirectional"  # the one owner; the ar objective makes it causal;
+  #   prefix_bidirectional: the image tokens also attend to the prompt (masking.ATTENTION_MODES)
   c.model.max_prompt_len = 0          # 0: longest templated training instruction + headroom (stored in meta/)
   c.model.dtype = "float32"          # compute dtype; params stay float32
   c.model.remat = False

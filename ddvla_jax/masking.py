@@ -25,7 +25,10 @@ import jax.numpy as jnp
 PREFIX_SEGMENT = 0
 ACTION_SEGMENT = 1
 
-ATTENTION_MODES = ("prefix_causal_actions_bidirectional", "full_bidirectional", "causal")
+ATTENTION_MODES = ("prefix_causal_actions_bidirectional", "prefix_bidirectional", "full_bidirectional", "causal")
+# The modes whose prefix never attends to the actions: the prefix KV cache is exact, the action
+# block bidirectional (they differ only inside the prefix).
+CACHED_BIDIRECTIONAL_MODES = ("prefix_causal_actions_bidirectional", "prefix_bidirectional")
 SCHEDULES = ("cosine", "linear", "sqrt", "square", "constant_one")
 
 
@@ -45,6 +48,9 @@ def attention_mask(segment_ids: jax.Array, valid: jax.Array,
     segment_ids: `[B, S]` int, 0 for prefix tokens, 1 for action tokens.
     valid: `[B, S]` bool, False for padding (never attended to).
     mode: `prefix_causal_actions_bidirectional` (default, exact prefix cache),
+      `prefix_bidirectional` (a prefix-LM: prefix tokens see every valid prefix
+      token, so the image tokens attend to the instruction that follows them;
+      actions as in the default; the cache stays exact),
       `full_bidirectional` (every valid token sees every valid token: the
       released PyTorch code), or `causal` (plain left-to-right: AR baseline).
     kv_segment_ids, kv_valid: `[B, S_kv]` for the keys when they differ from
@@ -80,6 +86,9 @@ def attention_mask(segment_ids: jax.Array, valid: jax.Array,
     allowed = causal
   elif mode == "full_bidirectional":
     allowed = jnp.ones((1, s_q, s_kv), bool)
+  elif mode == "prefix_bidirectional":
+    # Prefix queries: every prefix key. Action queries: every key.
+    allowed = (segment_ids[:, :, None] == ACTION_SEGMENT) | (kv_segment_ids[:, None, :] == PREFIX_SEGMENT)
   else:
     q_seg = segment_ids[:, :, None]
     k_seg = kv_segment_ids[:, None, :]

@@ -46,9 +46,15 @@ def test_every_decoder_gives_a_chunk_in_range(policy, mode):
   np.testing.assert_array_equal(a, p.infer(_obs()))  # deterministic for the default rng
 
 
-def test_cached_and_full_recompute_decoding_agree(policy):
-  """The exact prefix cache changes nothing: same tokens as recomputing the whole sequence."""
+@pytest.mark.parametrize("attention", ["prefix_causal_actions_bidirectional", "prefix_bidirectional"])
+def test_cached_and_full_recompute_decoding_agree(policy, attention):
+  """The exact prefix cache changes nothing: same tokens as recomputing the whole sequence, in both
+  modes whose prefix never sees the actions (the prefix pass must attend as the training mask does)."""
   from ddvla_jax.policy import generate
+  if attention != policy.config.attention:
+    policy = Policy(params=policy.params, config=policy.config.replace(attention=attention),
+                    action_tokenizer=policy.action_tokenizer, text_tokenizer=policy.text_tokenizer,
+                    norm_stats=policy.norm_stats)
   obs = _obs()
   ids, valid = policy.encode_instructions(obs["instruction"])
   inputs = policy.model_inputs(jax.numpy.asarray(obs["images"]), obs["proprio"], ids, valid)
@@ -190,3 +196,22 @@ def test_policy_fn_takes_the_prompt_as_an_argument_so_rollouts_do_not_embed_it(p
     policy.policy_fn(instr, prompt=(ids, valid))
   with pytest.raises(ValueError, match="instructions or prompt"):
     policy.policy_fn()
+
+
+def test_prefix_bidirectional_cache_gives_the_full_pass_logits_and_differs_from_the_causal_prefix(policy):
+  # The prefix pass must build the cache with the mask the model was trained with: with a causal prefix
+  # cache under a prefix_bidirectional model the logits would move by as much as the two modes differ.
+  obs = _obs()
+  ids, valid = policy.encode_instructions(obs["instruction"])
+  inputs = policy.model_inputs(jax.numpy.asarray(obs["images"]), obs["proprio"], ids, valid)
+  args = [inputs[k] for k in ("images", "view_valid", "proprio", "prompt_ids", "prompt_valid")]
+  masked = jax.numpy.full((2, policy.config.action_len), policy.config.num_bins, jax.numpy.int32)
+  out = {}
+  for mode in ("prefix_bidirectional", "prefix_causal_actions_bidirectional"):
+    model = vla_lib.VLA(policy.config.replace(attention=mode))
+    full = model.apply({"params": policy.params}, *args, masked)
+    state = model.apply({"params": policy.params}, *args, method=vla_lib.VLA.prefix)
+    cached, _ = model.apply({"params": policy.params}, state, masked, write_cache=False, method=vla_lib.VLA.actions)
+    np.testing.assert_allclose(np.asarray(cached), np.asarray(full), rtol=1e-4, atol=1e-5)
+    out[mode] = np.asarray(full)
+  assert np.abs(out["prefix_bidirectional"] - out["prefix_causal_actions_bidirectional"]).max() > 1e-3

@@ -89,6 +89,24 @@ def test_prefix_causal_actions_bidirectional():
   assert m[1].tolist() == [False, True, False, False, False, False, False]
 
 
+def test_prefix_bidirectional_lets_the_prefix_see_all_of_itself_and_never_the_actions():
+  p, l = 4, 3
+  seg = jnp.asarray([[0] * p + [1] * l])
+  valid = jnp.asarray([[True, False, True, True] + [True] * l])  # one padded prefix slot
+  m = np.asarray(masking.attention_mask(seg, valid, "prefix_bidirectional"))[0]
+  default = np.asarray(masking.attention_mask(seg, valid))[0]
+  # prefix rows: every valid prefix key, later ones included (the default sees earlier ones only)
+  assert m[0, :4].tolist() == [True, False, True, True] and default[0, :4].tolist() == [True, False, False, False]
+  assert not m[:4, 4:].any()                                  # never the actions: the cache stays exact
+  np.testing.assert_array_equal(m[4:], default[4:])            # action rows as in the default
+  # the cached action pass gives the same rows in both modes
+  kv_seg, kv_valid = jnp.asarray([[0, 0, 0, 1, 1, 1]]), jnp.asarray([[True] * 5 + [False]])
+  a, b = (np.asarray(masking.attention_mask(jnp.ones((1, 2), jnp.int32), jnp.ones((1, 2), bool), mode,
+                                             kv_segment_ids=kv_seg, kv_valid=kv_valid, q_offset=3))
+          for mode in ("prefix_bidirectional", "prefix_causal_actions_bidirectional"))
+  np.testing.assert_array_equal(a, b)
+
+
 def test_other_modes_and_cache_form():
   seg, valid = _segments(3, 2)
   full = np.asarray(masking.attention_mask(seg, valid, "full_bidirectional"))[0]

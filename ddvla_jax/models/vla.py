@@ -277,8 +277,10 @@ class VLA(nn.Module):
     cache = llama_lib.init_cache(c.llm, b, p + c.action_len)
     kv_valid = jnp.concatenate([pre_valid, jnp.zeros((b, c.action_len), bool)], axis=1)
     kv_seg = jnp.concatenate([jnp.zeros((b, p), jnp.int32), jnp.ones((b, c.action_len), jnp.int32)], 1)
-    mask = masking.attention_mask(jnp.zeros((b, p), jnp.int32), pre_valid,
-                                  "prefix_causal_actions_bidirectional",
+    # The prefix attends as the training mask let it (a causal or an AR model: causally).
+    prefix_mode = "prefix_bidirectional" if c.attention == "prefix_bidirectional" else \
+        "prefix_causal_actions_bidirectional"
+    mask = masking.attention_mask(jnp.zeros((b, p), jnp.int32), pre_valid, prefix_mode,
                                   kv_segment_ids=kv_seg, kv_valid=kv_valid)
     # Padded prefix query rows would be all-False over the cache: let them see
     # slot 0 (BOS, always valid) so softmax stays finite; their output is unused.
@@ -298,7 +300,8 @@ class VLA(nn.Module):
         Discrete diffusion passes all L (start = 0) each step; AR passes one;
         the flow head passes x_t [B, H, D] float with `time` t [B].
       start: first action slot (static or traced scalar).
-      attention: `prefix_causal_actions_bidirectional` (default) or `causal`.
+      attention: `prefix_causal_actions_bidirectional` (default), `prefix_bidirectional` (the same
+        action mask) or `causal`.
       write_cache: False = read-only pass (bidirectional, start = 0): the
         tokens attend to the prefix cache and to themselves and nothing is
         written, so a decode loop closing over the cache never copies it.
@@ -315,7 +318,7 @@ class VLA(nn.Module):
     positions = (state["next_position"][:, None] + start + jnp.arange(n)[None]).astype(jnp.int32)
     embeds = self.embed_actions(action_tokens, time)
     if not write_cache:
-      if mode != "prefix_causal_actions_bidirectional":
+      if mode not in masking.CACHED_BIDIRECTIONAL_MODES:
         raise ValueError(f"write_cache=False supports the bidirectional action block only; got attention={mode!r}")
       # Keys: the cache buffer (valid prefix; its unwritten action slots
       # masked) followed by the n new tokens.
