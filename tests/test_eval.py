@@ -172,3 +172,22 @@ def test_eval_bad_input(workdir, tmp_path, capsys):
   import jax
   assert not jax.config.jax_compilation_cache_dir  # tests run with DDVLA_COMPILE_CACHE=off (conftest.py)
   assert "persistent compile cache" in _cli_error(capsys, f"--workdir={workdir}", "--compile_only", *small)
+
+
+def test_episode_batch_is_the_eval_layout_and_names_bad_input():
+  # The one home of the batch layout that grasp_trace reruns: task-major, init ids 0..n-1 per task.
+  import types
+  import numpy as np
+  from ddvla_jax.evaluation.mjx import episode_batch
+  from ddvla_jax.evaluation.results import EvalError
+  policy = types.SimpleNamespace(source_image_size=None, image_size=32)
+  env, tasks, tids, iids, max_steps = episode_batch(policy, "spatial", task_ids=[3, 1], episodes_per_task=2)
+  assert tasks == [3, 1] and tids.tolist() == [3, 3, 1, 1] and iids.tolist() == [0, 1, 0, 1]
+  assert max_steps == int(np.max(env.max_steps(tids))) and env.image_size == 32
+  assert episode_batch(policy, "spatial", task_ids=[0], episodes_per_task=1, max_steps=7)[4] == 7
+  with pytest.raises(EvalError, match=r"task ids \[10\] are out of range for suite 'spatial'"):
+    episode_batch(policy, "spatial", task_ids=[10])
+  with pytest.raises(EvalError, match=r"episodes_per_task must be in \[1, 50\]; got 51"):
+    episode_batch(policy, "spatial", episodes_per_task=51)
+  with pytest.raises(EvalError, match="bogus"):
+    episode_batch(policy, "bogus")

@@ -248,17 +248,17 @@ def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace, chunk: Opt
   return out
 
 
-def traced_rollout(policy, suite: str, task_ids: Sequence[int], episodes_per_task: int = 50, seed: int = 0,
+def traced_rollout(policy, suite: str, task_ids: Optional[Sequence[int]] = None, episodes_per_task: int = 50,
+                   seed: int = 0,
                    progress: bool = True) -> Dict[str, Any]:
-  """The MJX eval's rollout (`evaluation/mjx.py`: the same env size, episode order, keys and jitted
-  arguments) with the per-step trace, on the host as numpy, with env, tids, iids and the wall time."""
+  """The MJX eval's rollout (`evaluation/mjx.py`: its `episode_batch`, keys and jitted arguments) with
+  the per-step trace, on the host as numpy, with env, tids, iids and the wall time. (On one device: a
+  multi-device eval shards the batch, which this does not.)"""
   import jax
   import jax.numpy as jnp
   from ddvla_jax import envs
-  env = envs.make_env(suite, image_size=policy.source_image_size or max(policy.image_size, 32))
-  tids = np.repeat(np.asarray(task_ids, np.int32), episodes_per_task)
-  iids = np.tile(np.arange(episodes_per_task, dtype=np.int32), len(task_ids))
-  max_steps = int(np.max(env.max_steps(tids)))
+  from ddvla_jax.evaluation.mjx import episode_batch
+  env, _, tids, iids, max_steps = episode_batch(policy, suite, task_ids=task_ids, episodes_per_task=episodes_per_task)
   prompt = policy.encode_instructions(env.instructions(tids))
 
   def report(t, done, succeeded):
@@ -412,13 +412,16 @@ def main(argv=None) -> int:
       r["env"] = envs.make_env(meta.get("suite", args.suite), render=False)
     else:
       policy = CheckpointPolicy(args.workdir, args.step, decode, args.weights)()
-      from ddvla_jax.envs.tasks import get_suite
-      tasks = parse_task_ids(args.tasks) or list(range(len(get_suite(args.suite).tasks)))
+      tasks = parse_task_ids(args.tasks)  # None: all of the suite's, as the eval
   except (EvalError, OSError, ValueError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   if not args.from_trace:
-    r = traced_rollout(policy, args.suite, tasks, args.episodes_per_task, args.seed)
+    try:
+      r = traced_rollout(policy, args.suite, tasks, args.episodes_per_task, args.seed)
+    except EvalError as e:  # a bad suite, task id or episode count (episode_batch names it)
+      print(f"error: {e}", file=sys.stderr)
+      return 2
     meta = dict(suite=args.suite, workdir=os.path.abspath(args.workdir), checkpoint_step=policy.step,
                 weights=policy.weights, seed=args.seed, episodes_per_task=args.episodes_per_task,
                 decode=dict(decode), chunk=r["chunk"],

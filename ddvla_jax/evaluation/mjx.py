@@ -50,6 +50,38 @@ _DECODE_STATS = flags.DEFINE_bool("decode_stats", False, "Also decode the first 
 DEFAULT_SUITE = "spatial"
 
 
+def episode_batch(policy, suite: str, *, perturbation: Optional[str] = None,
+                  task_ids: Optional[Sequence[int]] = None, episodes_per_task: int = 50,
+                  max_steps: Optional[int] = None, image_size: Optional[int] = None):
+  """The env and the episodes of one batched MJX eval, in the eval's order (task-major, init ids
+  0..episodes_per_task-1 within each task): -> (env, task_list, tids [N] int32, iids [N] int32, max_steps).
+  The one home of that layout: an episode's rollout noise and outcome depend on its batch row, so a
+  tool that reruns an eval (`grasp_trace`) must build the batch the same way. Bad suite, task ids or
+  episode counts raise `EvalError` naming them.
+
+  image_size: env render size (default: `policy.source_image_size`, else the model's, at least 32);
+  max_steps: default the suite's limit over the batch (LIBERO's), fixed on the host before jit."""
+  from ddvla_jax import envs
+  from ddvla_jax.envs.tasks import NUM_INITS
+  try:
+    env = envs.make_env(suite, perturbation=perturbation,
+                        image_size=image_size or policy.source_image_size or max(policy.image_size, 32))
+  except ValueError as e:
+    raise EvalError(str(e)) from e
+  num_tasks = len(env.task_names)
+  task_list = list(range(num_tasks)) if task_ids is None else [int(t) for t in task_ids]
+  bad = [t for t in task_list if not 0 <= t < num_tasks]
+  if bad:
+    raise EvalError(f"task ids {bad} are out of range for suite {suite!r} ({num_tasks} tasks)")
+  if not 1 <= episodes_per_task <= NUM_INITS:
+    raise EvalError(f"episodes_per_task must be in [1, {NUM_INITS}]; got {episodes_per_task}")
+  tids = np.repeat(np.asarray(task_list, np.int32), episodes_per_task)                # [N]
+  iids = np.tile(np.arange(episodes_per_task, dtype=np.int32), len(task_list))        # [N]
+  if max_steps is None:
+    max_steps = int(np.max(env.max_steps(tids)))
+  return env, task_list, tids, iids, max_steps
+
+
 def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                    task_ids: Optional[Sequence[int]] = None, episodes_per_task: int = 50, seed: int = DEFAULT_SEED,
                    replan: Optional[int] = None, max_steps: Optional[int] = None, image_size: Optional[int] = None,
@@ -70,23 +102,9 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   image_size: env render size (default: `policy.source_image_size`, else the model's, at least 32).
   """
   from ddvla_jax import envs
-  from ddvla_jax.envs.tasks import NUM_INITS
-  try:
-    env = envs.make_env(suite, perturbation=perturbation,
-                        image_size=image_size or policy.source_image_size or max(policy.image_size, 32))
-  except ValueError as e:
-    raise EvalError(str(e)) from e
-  num_tasks = len(env.task_names)
-  task_list = list(range(num_tasks)) if task_ids is None else [int(t) for t in task_ids]
-  bad = [t for t in task_list if not 0 <= t < num_tasks]
-  if bad:
-    raise EvalError(f"task ids {bad} are out of range for suite {suite!r} ({num_tasks} tasks)")
-  if not 1 <= episodes_per_task <= NUM_INITS:
-    raise EvalError(f"episodes_per_task must be in [1, {NUM_INITS}]; got {episodes_per_task}")
-  tids = np.repeat(np.asarray(task_list, np.int32), episodes_per_task)                # [N]
-  iids = np.tile(np.arange(episodes_per_task, dtype=np.int32), len(task_list))        # [N]
-  if max_steps is None:  # the suite's limit (LIBERO's), fixed on the host before jit
-    max_steps = int(np.max(env.max_steps(tids)))
+  env, task_list, tids, iids, max_steps = episode_batch(policy, suite, perturbation=perturbation, task_ids=task_ids,
+                                                        episodes_per_task=episodes_per_task, max_steps=max_steps,
+                                                        image_size=image_size)
   instructions = env.instructions(tids)
   rng = jax.random.key(seed)
   n_dev = jax.device_count()
