@@ -26,6 +26,18 @@ MOVED_M = 0.02
 PROPRIO_DIM = 8
 
 
+def box_distance(rel, lo, hi) -> np.ndarray:
+  """Distance (m) of offsets rel [..., k] from the box [lo, hi] ([k] each, per axis), 0 inside (host numpy)."""
+  rel = np.asarray(rel)
+  return np.linalg.norm(np.maximum(np.asarray(lo) - rel, 0.0) + np.maximum(rel - np.asarray(hi), 0.0), axis=-1)
+
+
+def failure_names(modes, success) -> list:
+  """Each episode's outcome by name (the results' `failure_by_init`): "succeeded", else its
+  `Env.failure_modes` mode from FAILURE_MODES; modes, success [N]."""
+  return ["succeeded" if s else FAILURE_MODES[int(m)] for m, s in zip(modes, success)]
+
+
 @flax.struct.dataclass
 class EnvState:
   """Batched env state. obs: {"images": [B, V, H, W, 3] uint8, "proprio": [B, 8] float32}."""
@@ -177,10 +189,23 @@ class Env:
       this = np.where(k == 0, np.where(moved, moved_off, untouched), joint_short)
       new = ~decided & ~met
       mode = np.where(new, this, mode)
-      out = np.maximum(lo[t, c] - rel, 0.0) + np.maximum(rel - hi[t, c], 0.0)  # per axis, 0 inside the box
-      miss = np.where(new & (k == 0), np.linalg.norm(out, axis=-1), miss)
+      miss = np.where(new & (k == 0), box_distance(rel, lo[t, c], hi[t, c]), miss)
       decided |= new
     return mode, miss
+
+  def position_clause(self, task_id: int, xpos=None):
+    """(object body, reference body, lo [3], hi [3]) of the task's first relative-position success
+    clause unmet in the body positions xpos [nbody, 3] (the clause `failure_modes` names a
+    moved-off-target or untouched episode by, when the joint clauses before it hold); xpos None: the
+    first position clause. None where there is none (a joint-only task, or all met)."""
+    kind, a, b, lo, hi = (np.asarray(x)[task_id] for x in self._succ)
+    for c in range(kind.shape[0]):
+      if kind[c] != 0:
+        continue
+      rel = None if xpos is None else np.asarray(xpos[a[c]]) - np.asarray(xpos[b[c]])
+      if rel is None or not np.all((rel >= lo[c]) & (rel <= hi[c])):
+        return int(a[c]), int(b[c]), lo[c], hi[c]
+    return None
 
   def _build_inits(self):
     m = self.mj_model

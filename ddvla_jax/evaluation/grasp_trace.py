@@ -75,9 +75,9 @@ TURN_UP = 0.3
 
 def box_xy_distance(obj_xy, ref_xy, lo, hi) -> np.ndarray:
   """Horizontal distance (m) of obj from the box ref + [lo, hi] (xy parts used), 0 inside; [..., 2] -> [...]."""
+  from ddvla_jax.envs.suite import box_distance
   rel = np.asarray(obj_xy)[..., :2] - np.asarray(ref_xy)[..., :2]
-  lo, hi = np.asarray(lo)[:2], np.asarray(hi)[:2]
-  return np.linalg.norm(np.maximum(lo - rel, 0.0) + np.maximum(rel - hi, 0.0), axis=-1)
+  return box_distance(rel, np.asarray(lo)[:2], np.asarray(hi)[:2])
 
 
 def z_reversals(z) -> int:
@@ -165,20 +165,6 @@ def classify_episode(obj, eef, grip, miss_xy, obj0, fingers=None, above_box=None
   return dict(rec, mode="released_early" if early else "set_down_off_target")
 
 
-def _target_clause(env, task_id: int, x1=None) -> tuple:
-  """(object body, reference body, lo, hi) of the task's first position clause unmet in the body
-  positions x1 [nbody, 3] (`Env.failure_modes` named the episode moved-off-target on it: earlier joint
-  clauses hold); x1 None: the first position clause. None where there is none (a joint-only task)."""
-  kind, a, b, lo, hi = (np.asarray(x)[task_id] for x in env._succ)
-  for c in range(kind.shape[0]):
-    if kind[c] != 0:
-      continue
-    rel = None if x1 is None else x1[a[c]] - x1[b[c]]
-    if rel is None or not np.all((rel >= lo[c]) & (rel <= hi[c])):
-      return int(a[c]), int(b[c]), lo[c], hi[c]
-  return None
-
-
 def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace, chunk: Optional[int] = None) -> Dict[str, Any]:
   """Every failed moved-off-target episode of a traced rollout classified (`classify_episode`).
 
@@ -190,7 +176,7 @@ def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace, chunk: Opt
   the commanded z fall on each step of a chunk [chunk], from the lift to the loss of the classified
   episodes ("lost") and from the lift to the success of the successes ("succeeded"): a turn decided
   by a new chunk lands on step 0, one inside a chunk's own motion elsewhere."""
-  from ddvla_jax.envs.suite import FAILURE_MODES
+  from ddvla_jax.envs.suite import FAILURE_MODES, failure_names
   xpos, proprio, action = (np.asarray(trace[k]) for k in ("xpos", "proprio", "action"))
   tids, success, steps = np.asarray(tids), np.asarray(success, bool), np.asarray(steps)
   modes, _ = env.failure_modes(tids, init_xpos, xpos[-1], qpos)
@@ -202,7 +188,7 @@ def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace, chunk: Opt
     details = dict.fromkeys(LOSS_DETAILS, 0)
     for i in np.flatnonzero(sel & ~success & (modes == moved)):
       n = int(steps[i])
-      obj, ref, lo, hi = _target_clause(env, int(t), xpos[n - 1, i])
+      obj, ref, lo, hi = env.position_clause(int(t), xpos[n - 1, i])
       rec = classify_episode(xpos[:n, i, obj], proprio[:n, i, :3], action[:n, i, 6],
                              box_xy_distance(xpos[:n, i, obj], xpos[:n, i, ref], lo, hi), init_xpos[i, obj],
                              fingers=proprio[:n, i, 6:8].sum(-1),
@@ -221,12 +207,12 @@ def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace, chunk: Opt
                   "successes": int(success[sel].sum()),
                   "failure_modes": {m: int((lost == k).sum()) for k, m in enumerate(FAILURE_MODES) if k},
                   "loss_modes": counts, "loss_details": {k: int(v) for k, v in details.items()},
-                  "failure_by_init": ["succeeded" if s else FAILURE_MODES[m] for m, s in zip(modes[sel], success[sel])]})
+                  "failure_by_init": failure_names(modes[sel], success[sel])})
   total = {m: sum(r["loss_modes"][m] for r in tasks) for m in LOSS_MODES}
   # The successes' carries for comparison: steps from the lift to the success and the grip site's z reversals.
   carry = []
   for i in np.flatnonzero(success):
-    clause = _target_clause(env, int(tids[i]))
+    clause = env.position_clause(int(tids[i]))
     if clause is None:
       continue
     obj = clause[0]
@@ -328,7 +314,7 @@ def figure(diag: Dict[str, Any], trace, tids, iids, init_xpos, env, path: str, p
   for ax, m in zip(axes[0], present):
     for r in [r for r in diag["episodes"] if r["mode"] == m][:per_mode]:
       b = index[(r["task_id"], r["init_id"])]
-      obj = _target_clause(env, r["task_id"], trace["xpos"][r["steps"] - 1, b])[0]
+      obj = env.position_clause(r["task_id"], trace["xpos"][r["steps"] - 1, b])[0]
       z = 100 * (trace["xpos"][:r["steps"], b, obj, 2] - init_xpos[b, obj, 2])
       line, = ax.plot(z, color=colours[m], lw=1.2, label=f"task {r['task_id']} init {r['init_id']}")
       ax.plot(5 * trace["action"][:r["steps"], b, 6], color=line.get_color(), lw=0.8, ls="--", alpha=0.6)

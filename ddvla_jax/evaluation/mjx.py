@@ -160,7 +160,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   holder["bar"] = None
   failures = np.asarray(jax.device_get(out["decode_failures"]))                        # [N] int
   wall = time.perf_counter() - t0
-  from ddvla_jax.envs.suite import FAILURE_MODES
+  from ddvla_jax.envs.suite import FAILURE_MODES, failure_names
   x0, x1, q1 = jax.device_get((out["init_xpos"], out["state"].data.xpos, out["state"].data.qpos))
   modes, miss = env.failure_modes(tids, x0, x1, q1)                                   # [N] ids, [N] m
   tasks = []
@@ -178,8 +178,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                                       decode_failures=int(failures[sel].sum()),
                                       failure_modes={m: int((lost == k).sum()) for k, m in enumerate(FAILURE_MODES)
                                                      if k > 0 or (lost == 0).any()},
-                                      failure_by_init=[FAILURE_MODES[m] if not s else "succeeded"
-                                                       for m, s in zip(modes[sel], success[sel])],
+                                      failure_by_init=failure_names(modes[sel], success[sel]),
                                       miss_cm_quartiles=(np.percentile(100 * off, [25, 50, 75]).round(2).tolist()
                                                          if off.size else None)))
   result = {"benchmark": "mjx", "suite": suite, "perturbation": perturbation, "tasks": tasks,
