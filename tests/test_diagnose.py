@@ -79,6 +79,7 @@ def test_success_by_position_finds_the_body_that_decides_success(tmp_path):
   assert t4["best"] == "bowl_a.y" and t4["r"] > 0.8, t4["best"]
   assert t4["count_by_init"] == [2 * int(y > ys.mean()) for y in ys]
   assert t0["best"] is None and t0["r"] is None and t0["success_rate"] == 1.0
+  assert a["devices"] == ["cpu:cpu"] and layout._card(a) == " (cpu:cpu)"  # the figures' titles name the card
   assert max(abs(v) for v in t4["best_displacement_cm"]) <= 1.0 + 1e-6  # spatial noise: +-1 cm
   # Runs of different eval set-ups are refused; the CLI writes the JSON and the figure.
   with pytest.raises(Exception, match="differ in suite"):

@@ -118,8 +118,16 @@ def analyse(runs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
                   "best": best, "r": rs[best] if best else None, "r_by_body_axis": rs,
                   "count_by_init": row.tolist(),
                   "best_displacement_cm": (100 * disp[best]).round(3).tolist() if best else None})
+  # The cards the runs were evaluated on: the figures name them (a number without its card is half a number).
+  devices = sorted({str(r.get("device", "unknown device")) for r in runs})
   return {"suite": s["suite"], "perturbation": s["perturbation"], "runs": s["runs"], "init_ids": s["init_ids"],
-          "tasks": tasks, "by_spot": by_spot(s, pos)}
+          "devices": devices, "tasks": tasks, "by_spot": by_spot(s, pos)}
+
+
+def _card(analysis: Dict[str, Any]) -> str:
+  """' (gpu:NVIDIA H200)': the figures' default title's suffix; '' for an analysis without devices."""
+  devices = analysis.get("devices") or []
+  return f" ({', '.join(devices)})" if devices else ""
 
 
 def figure(analysis: Dict[str, Any], path: str, title: str = "") -> None:
@@ -152,7 +160,8 @@ def figure(analysis: Dict[str, Any], path: str, title: str = "") -> None:
     ax.axis("off")
   for ax in axes[:, 0]:
     ax.set_ylabel(f"success, fraction of {n} runs", fontsize=8)
-  fig.suptitle(title or f"MJX {analysis['suite']}: success per init against the displaced body", fontsize=10)
+  fig.suptitle(title or f"MJX {analysis['suite']}: success per init against the displaced body{_card(analysis)}",
+               fontsize=10)
   figures.save(fig, path)
 
 
@@ -180,7 +189,8 @@ def spot_figure(analysis: Dict[str, Any], path: str, title: str = "") -> None:
     ax.set_ylabel("x (m)", fontsize=8)
     ax.set_title(f"{body}: success by its spot", fontsize=9)
     ax.grid(alpha=0.3)
-  fig.suptitle(title or f"MJX {analysis['suite']}: success by where each shuffled body stood", fontsize=10)
+  fig.suptitle(title or f"MJX {analysis['suite']}: success by where each shuffled body stood{_card(analysis)}",
+               fontsize=10)
   figures.save(fig, path)
 
 
