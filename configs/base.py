@@ -76,6 +76,9 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.model.num_views = 2
   c.model.horizon = 8
   c.model.proprio = True
+  # The proprio token also reads the previous executed action (zeros at an episode's start): the
+  # laptop runs lose carried bowls where a frame and a state look alike going up and going down.
+  c.model.prev_action = False
   c.model.film = False
   c.model.attention = "prefix_causal_actions_bidirectional"  # the one owner; the ar objective makes it causal;
   #   prefix_bidirectional: the image tokens also attend to the prompt (masking.ATTENTION_MODES)

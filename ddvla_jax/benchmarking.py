@@ -315,7 +315,9 @@ def random_observation(cfg, batch: int, seed: int = 1) -> Dict[str, Any]:
   obs = {"images": gen.integers(0, 256, (batch, cfg.num_views, s, s, 3), dtype=np.uint8),
          "instruction": [filler_prompt(cfg.max_prompt_len)[1]] * batch}
   if cfg.proprio_dim:
-    obs["proprio"] = gen.uniform(-1.0, 1.0, (batch, cfg.proprio_dim)).astype(np.float32)
+    obs["proprio"] = gen.uniform(-1.0, 1.0, (batch, cfg.state_dim)).astype(np.float32)
+  if cfg.prev_action:
+    obs["prev_action"] = gen.uniform(-1.0, 1.0, (batch, cfg.action_dim)).astype(np.float32)
   return obs
 
 
@@ -323,7 +325,9 @@ def device_call(policy, obs: Dict[str, Any], rng):
   """(the jitted function `Policy.infer` calls, its device-resident arguments for `obs`)."""
   import jax.numpy as jnp
   ids, valid = policy.encode_instructions(obs["instruction"])
-  proprio = jnp.asarray(obs["proprio"]) if policy.config.proprio_dim else None
+  from ddvla_jax.policy import proprio_input
+  proprio = proprio_input(policy.config, obs.get("proprio"), obs.get("prev_action"))
+  proprio = None if proprio is None else jnp.asarray(proprio)
   return policy._infer, (policy.params, jnp.asarray(obs["images"]), proprio, jnp.asarray(ids),
                          jnp.asarray(valid), rng)
 

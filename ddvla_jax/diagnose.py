@@ -32,22 +32,27 @@ def heldout_rows(episodes: Sequence[Dict[str, Any]], horizon: int, stride: int =
   `envs.generate.generate_episodes` returns them).
 
   Returns (images [N, V, S, S, 3] uint8, proprio [N, 8] float32, instructions
-  list[str] of N, targets [N, H, D] float32, episode index [N] int).
+  list[str] of N, targets [N, H, D] float32, episode index [N] int, prev_action [N, D] float32:
+  the action before each row's step, zeros at an episode's first).
   """
+  from ddvla_jax.data.source import previous_actions
   if stride < 1:
     raise ValueError(f"stride must be >= 1; got {stride}")
-  imgs, prop, instr, tgt, epi = [], [], [], [], []
+  imgs, prop, instr, tgt, epi, prev = [], [], [], [], [], []
   for e, ep in enumerate(episodes):
     views = [ep["image"]] + ([ep["wrist_image"]] if "wrist_image" in ep else [])
+    before = previous_actions(ep["action"])
     for t in range(0, len(ep["action"]), stride):
       imgs.append(np.stack([v[t] for v in views]))
       prop.append(ep["state"][t])
+      prev.append(before[t])
       instr.append(ep["language_instruction"])
       tgt.append(chunk_target(np.asarray(ep["action"], np.float32), t, horizon))
       epi.append(e)
   if not imgs:
     raise ValueError("no held-out rows: the episodes are empty")
-  return np.stack(imgs), np.stack(prop).astype(np.float32), instr, np.stack(tgt), np.asarray(epi)
+  return (np.stack(imgs), np.stack(prop).astype(np.float32), instr, np.stack(tgt), np.asarray(epi),
+          np.stack(prev))
 
 
 def heldout_accuracy(policy, episodes: Sequence[Dict[str, Any]], stride: int = 10, batch_size: int = 64,
@@ -59,13 +64,13 @@ def heldout_accuracy(policy, episodes: Sequence[Dict[str, Any]], stride: int = 1
   for the K-bin heads the decoded tokens themselves (bin centres re-encode to their bin), and
   the same measure for the FAST and flow heads, whose outputs are not K-bin tokens."""
   import jax
-  images, proprio, instructions, targets, _ = heldout_rows(episodes, policy.horizon, stride)
+  images, proprio, instructions, targets, _, prev = heldout_rows(episodes, policy.horizon, stride)
   tok = policy.action_tokenizer.bins
   n, h, d = targets.shape
   pred_actions = []
   for s in range(0, n, batch_size):
     sl = slice(s, min(s + batch_size, n))
-    obs = {"images": images[sl], "proprio": proprio[sl], "instruction": instructions[sl]}
+    obs = {"images": images[sl], "proprio": proprio[sl], "prev_action": prev[sl], "instruction": instructions[sl]}
     pred_actions.append(np.asarray(policy.infer(obs, jax.random.key(seed + s))))
   pred_actions = np.concatenate(pred_actions)
   pred_tokens = np.asarray(tok.encode(pred_actions))        # [N, H, D]

@@ -4,6 +4,8 @@
     actions = policy.infer({"images": images,           # [B, V, H, W, 3] uint8
                             "proprio": proprio,         # [B, P] float32 (raw)
                             "instruction": ["put the bowl on the plate", ...]})
+    # (a model trained with model.prev_action=True also takes "prev_action": [B, 7] float32,
+    #  the last executed action, zeros at an episode's start)
     # actions: [B, H, 7] float32 numpy
 
 `generate` is the one function that turns model inputs into the decoder's
@@ -100,6 +102,23 @@ def generate(model: vla_lib.VLA, params, inputs: Dict[str, Array], rng: Array, *
   apply = functools.partial(model.apply, {"params": params})
   return SAMPLERS[decoder](apply, args, rng, model.config, inputs["prompt_ids"].shape[0], decode_config,
                            attention or model.config.attention)
+
+
+def proprio_input(config: vla_lib.VLAConfig, state, prev_action=None):
+  """The model's raw proprio `[B, proprio_dim]` from an observation's parts: the robot state
+  `[B, state_dim]` and, for a model that reads it (`config.prev_action`), the previous executed
+  action `[B, action_dim]` (zeros at an episode's start; data/source.previous_actions) after it.
+  numpy in, numpy out (the server); jax in (a jitted rollout), jax out. None when the model has
+  no proprio token."""
+  if not config.proprio_dim:
+    return None
+  if not config.prev_action:
+    return state
+  if prev_action is None:
+    raise ValueError(f"this policy reads the previous action: pass obs['prev_action'] [B, {config.action_dim}] "
+                     "float32, the last executed action (zeros at an episode's start)")
+  xp = np if isinstance(state, np.ndarray) and isinstance(prev_action, np.ndarray) else jnp
+  return xp.concatenate([xp.asarray(state, xp.float32), xp.asarray(prev_action, xp.float32)], axis=-1)
 
 
 def preprocess_images(images: Array, image_size: int, crop_scale: float = 1.0) -> Array:
@@ -201,7 +220,9 @@ class Policy:
 
   def model_inputs(self, images: Array, proprio: Optional[Array], prompt_ids: Array,
                    prompt_valid: Array) -> Dict[str, Array]:
-    """Device-side preprocessing shared by `infer` and `policy_fn` (jit-able)."""
+    """Device-side preprocessing shared by `infer` and `policy_fn` (jit-able). `proprio` is the
+    model's raw proprio `[B, proprio_dim]` (`proprio_input`: the state, then the previous action
+    for a `prev_action` model)."""
     c = self.config
     b, v = images.shape[:2]
     if c.image_size:
@@ -245,10 +266,13 @@ class Policy:
   def validate(self, obs: Dict[str, Any]) -> None:
     """Raises ValueError naming the bad field, its shape/dtype and the expected one."""
     c = self.config
-    for key in ("images", "instruction") + (("proprio",) if c.proprio_dim else ()):
+    keys = ("images", "instruction") + (("proprio",) if c.proprio_dim else ()) + (
+        ("prev_action",) if c.prev_action else ())
+    for key in keys:
       if key not in obs:
+        extra = f", prev_action [B, {c.action_dim}] float32 (zeros at an episode's start)" if c.prev_action else ""
         raise ValueError(f"obs lacks {key!r}; expected keys images [B, V, H, W, 3] uint8, "
-                         f"proprio [B, {c.proprio_dim}] float32, instruction list[str]")
+                         f"proprio [B, {c.state_dim}] float32, instruction list[str]{extra}")
     images = obs["images"]
     shape, dtype = tuple(np.shape(images)), getattr(images, "dtype", None) or np.asarray(images).dtype
     if len(shape) != 5 or shape[-1] != 3 or not 1 <= shape[1] <= c.num_views:
@@ -261,12 +285,13 @@ class Policy:
     instr = obs["instruction"]
     if isinstance(instr, str) or len(instr) != b or not all(isinstance(s, str) for s in instr):
       raise ValueError(f"obs['instruction'] must be a list of {b} strings (one per image row); got {instr!r:.80}")
-    if c.proprio_dim:
-      p = obs["proprio"]
-      if tuple(np.shape(p)) != (b, c.proprio_dim):
-        raise ValueError(f"obs['proprio'] must be [B={b}, {c.proprio_dim}] float32; got shape {tuple(np.shape(p))}")
+    for key, dim in ((("proprio", c.state_dim),) if c.proprio_dim else ()) + (
+        (("prev_action", c.action_dim),) if c.prev_action else ()):
+      p = obs[key]
+      if tuple(np.shape(p)) != (b, dim):
+        raise ValueError(f"obs[{key!r}] must be [B={b}, {dim}] float32; got shape {tuple(np.shape(p))}")
       if not np.all(np.isfinite(np.asarray(p))):
-        raise ValueError("obs['proprio'] contains NaN or Inf")
+        raise ValueError(f"obs[{key!r}] contains NaN or Inf")
 
   def check_prompts(self, instructions: Sequence[str]) -> Dict[str, Any]:
     """Per-row prompt report: {"prompt_tokens", "max_prompt_len", "empty", "all_oov", "truncated",
@@ -316,7 +341,7 @@ class Policy:
     info = self.check_prompts(obs["instruction"])
     ids, valid = self.encode_instructions(obs["instruction"])  # warns once per process on truncation
     rng = jax.random.key(0) if rng is None else rng
-    proprio = obs.get("proprio") if self.config.proprio_dim else None
+    proprio = proprio_input(self.config, obs.get("proprio"), obs.get("prev_action"))
     actions, ok, tokens, trace = self._infer(self.params, jnp.asarray(obs["images"]), proprio, ids, valid, rng)
     actions = np.asarray(actions, np.float32)
     info["decode_failures"] = np.flatnonzero(~np.asarray(ok)).tolist()
@@ -326,7 +351,7 @@ class Policy:
 
   def policy_fn(self, instructions: Optional[Sequence[str]] = None, params=None,
                 with_status: bool = False, prompt=None) -> Callable[[Dict[str, Array], Array], Any]:
-    """A pure `(obs {"images", "proprio"}, rng) -> actions [B, H, 7]` for jitted rollouts
+    """A pure `(obs {"images", "proprio"[, "prev_action"]}, rng) -> actions [B, H, 7]` for jitted rollouts
     (`with_status`: `(actions, decoded [B] bool)`, see `act`; envs.rollout counts the failures).
     `rng` is one key for the batch, or a key array [B] (what envs.rollout passes): then each
     row decodes with its own key (`act_per_row`).
@@ -345,7 +370,8 @@ class Policy:
     params = self.params if params is None else params
 
     def fn(obs, rng):
-      inputs = self.model_inputs(obs["images"], obs.get("proprio"), ids, valid)
+      inputs = self.model_inputs(obs["images"], proprio_input(self.config, obs.get("proprio"),
+                                                              obs.get("prev_action")), ids, valid)
       per_row = jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.ndim == 1
       actions, ok = (self.act_per_row(params, inputs, rng) if per_row else self.act(params, inputs, rng))[:2]
       return (actions, ok) if with_status else actions

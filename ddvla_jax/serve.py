@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--image_keys", default="observation/image,observation/wrist_image",
                  help="request keys of the model's camera views, in view order (image, wrist_image)")
   p.add_argument("--state_key", default="observation/state", help="request key of the raw proprio state")
+  p.add_argument("--prev_action_key", default="observation/prev_action",
+                 help="request key of the last executed action (models trained with model.prev_action)")
   p.add_argument("--prompt_key", default="prompt", help="request key of the instruction")
   p.add_argument("--prompt_overflow", choices=("error", "truncate"), default="error",
                  help="a prompt over the model's max_prompt_len tokens: refuse it, or cut it and say so in the reply")
@@ -146,7 +148,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         raise ValueError(f"--decode {unknown[0]}=...: not a decoder setting; known: {', '.join(fields)}")
       policy = policy.with_decoding(**changes)  # DecodeConfig validates the values
     keys = KeyMap(image_keys=tuple(s.strip() for s in args.image_keys.split(",") if s.strip()),
-                  state_key=args.state_key, prompt_key=args.prompt_key)
+                  state_key=args.state_key, prompt_key=args.prompt_key, prev_action_key=args.prev_action_key)
     server = PolicyServer(policy, host=args.host, port=args.port, image_shape=args.image_size, keys=keys,
                           buckets=args.buckets, max_wait_ms=args.max_wait_ms,
                           max_message_bytes=int(args.max_message_mb * (1 << 20)), max_clients=args.max_clients,

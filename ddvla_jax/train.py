@@ -280,11 +280,27 @@ def build_model_config(cfg, text_tokenizer, instructions, codec=None) -> vla_lib
   except ValueError as e:  # e.g. a conv stem on a patch size that is not a power of 2
     raise TrainingError(f"model.vision_stem={stem!r}: {e}") from None
   return base.replace(llm=llm, vision=vision, num_views=m.num_views, horizon=m.horizon,
-                      proprio_dim=8 if m.proprio else 0, film=m.film,
+                      proprio_dim=_proprio_dim(m, base.action_dim), prev_action=_prev_action(m),
+                      film=m.film,
                       attention=ts.model_attention(cfg.objective.objective, m.attention),
                       max_prompt_len=prompt_length(cfg, text_tokenizer, instructions),
                       bos_id=base.bos_id if text_tokenizer.bos_id is None else int(text_tokenizer.bos_id),
                       **({} if codec is None else codec.model_fields()))
+
+
+def _prev_action(m) -> bool:
+  """`model.prev_action`, refused without the proprio token it rides on."""
+  prev = bool(m.get("prev_action", False))
+  if prev and not m.proprio:
+    raise TrainingError("model.prev_action=True feeds the previous action through the proprio token; "
+                        "it needs model.proprio=True")
+  return prev
+
+
+def _proprio_dim(m, action_dim: int) -> int:
+  """The proprio token's input dims: the 8-D robot state, plus the previous action's with prev_action."""
+  prev = _prev_action(m)  # (refuses prev_action without the token first)
+  return (8 + (action_dim if prev else 0)) if m.proprio else 0
 
 
 def _token_frequency(src, action_tok: ActionTokenizer) -> np.ndarray:
@@ -446,7 +462,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   iterator = pipeline.make_iterator(
       data_path, horizon=cfg.model.horizon, batch_size=cfg.train.batch_size // jax.process_count(),
       image_size=base_cfg.image_size or None, filter_noops=cfg.data.filter_noops, seed=cfg.seed,
-      num_workers=cfg.data.num_workers)
+      num_workers=cfg.data.num_workers, prev_action=bool(cfg.model.get("prev_action", False)))
   stats = iterator.stats
   bins = ActionTokenizer.from_stats(stats["action"]["q01"], stats["action"]["q99"],
                                     binary_dims=stats["action"].get("gripper_dims", (6,)))

@@ -67,7 +67,7 @@ class EarlyBuild:
 def batch_spec(batch_size: int, model_config, codec) -> Dict[str, jax.ShapeDtypeStruct]:
   """Shapes and dtypes of the host batch `train._device_batch` makes (global `batch_size`):
 
-    images [B, V, S, S, 3] uint8, view_valid [B, V] bool, proprio [B, 8] float32,
+    images [B, V, S, S, 3] uint8, view_valid [B, V] bool, proprio [B, 8 (15 with prev_action)] float32,
     prompt_ids [B, P] int32, prompt_valid [B, P] bool, actions [B, H, 7] float32,
     action_pad_mask [B, H] bool, action_label_mask [B, H] bool, and the codec's host targets (none for
     the K-bin codec).
@@ -75,7 +75,8 @@ def batch_spec(batch_size: int, model_config, codec) -> Dict[str, jax.ShapeDtype
   b, v, h, p = batch_size, model_config.num_views, model_config.horizon, model_config.max_prompt_len
   s = model_config.image_size
   spec = {"images": ((b, v, s, s, 3), np.uint8), "view_valid": ((b, v), np.bool_),
-          "proprio": ((b, STATE_DIM), np.float32), "prompt_ids": ((b, p), np.int32),
+          # the pipeline's proprio: the state, plus the previous action for a prev_action model
+          "proprio": ((b, model_config.proprio_dim or STATE_DIM), np.float32), "prompt_ids": ((b, p), np.int32),
           "prompt_valid": ((b, p), np.bool_), "actions": ((b, h, ACTION_DIM), np.float32),
           "action_pad_mask": ((b, h), np.bool_), "action_label_mask": ((b, h), np.bool_)}
   out = {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype) in spec.items()}

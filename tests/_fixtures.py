@@ -76,3 +76,36 @@ def frame_count(path) -> int:
       return im.n_frames
   import imageio.v2 as iio
   return len(iio.mimread(str(path), memtest=False))
+
+
+def fake_rollout_env(obs_fn=None, done_after=None):
+  """A stand-in for `envs.suite.Env` in `envs.rollout` tests (no physics): its state's `total`
+  [B, 7] sums every executed action; `obs_fn(task_ids, init_ids) -> obs dict` gives the
+  observation at reset and after (default {}); episode b is done after done_after[b] steps
+  (default: never)."""
+  import flax
+  import jax
+  import jax.numpy as jnp
+
+  @flax.struct.dataclass
+  class State:
+    task_ids: jax.Array
+    obs: dict
+    done: jax.Array
+    success: jax.Array
+    steps: jax.Array
+    total: jax.Array
+
+  class Env:
+    def reset(self, rng, task_ids, init_ids):
+      z = jnp.zeros(len(task_ids), jnp.int32)
+      obs = {} if obs_fn is None else obs_fn(np.asarray(task_ids), np.asarray(init_ids))
+      return State(task_ids=jnp.asarray(task_ids), obs=obs, done=z > 0, success=z > 0, steps=z,
+                   total=jnp.zeros((len(task_ids), 7)))
+
+    def step(self, state, action):
+      steps = state.steps + 1
+      done = state.done if done_after is None else steps >= jnp.asarray(done_after)
+      return state.replace(steps=steps, done=done, total=state.total + action)
+
+  return Env()

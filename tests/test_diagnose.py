@@ -18,7 +18,7 @@ class _Oracle:
 
   def __init__(self, episodes):
     self.action_tokenizer = ActionTokenizer.from_stats(-np.ones(7), np.ones(7))
-    _, _, _, self.targets, _ = diagnose.heldout_rows(episodes, self.horizon, stride=3)
+    _, _, _, self.targets, _, _ = diagnose.heldout_rows(episodes, self.horizon, stride=3)
     self.seen = 0
 
   def infer(self, obs, rng, return_trace=False):

@@ -230,31 +230,15 @@ def test_train_then_policy_and_mjx_eval_from_the_workdir(head, tmp_path, tiny_da
 def test_rollout_counts_the_chunks_that_did_not_decode():
   """envs.rollout with an `(actions, decoded)` policy (Policy.policy_fn(with_status=True)) counts
   the chunks that did not decode while the episode ran; a plain policy counts none."""
-  import flax
+  from _fixtures import fake_rollout_env
   from ddvla_jax.envs import suite as suite_lib
-
-  @flax.struct.dataclass
-  class State:
-    task_ids: jax.Array
-    obs: dict
-    done: jax.Array
-    success: jax.Array
-    steps: jax.Array
-
-  class Env:  # episode 1 ends after its first step, episode 0 runs on
-    def reset(self, rng, task_ids, init_ids):
-      z = jnp.zeros(2, jnp.int32)
-      return State(task_ids=z, obs={}, done=z > 0, success=z > 0, steps=z)
-
-    def step(self, state, action):
-      steps = state.steps + 1
-      return state.replace(done=steps >= jnp.array([100, 1]), steps=steps)
+  env = fake_rollout_env(done_after=[100, 1])  # episode 1 ends after its first step, episode 0 runs on
 
   ids = np.zeros(2, np.int32)
   failing = lambda obs, rng: (jnp.zeros((2, 2, 7)), jnp.array([False, False]))
-  out = suite_lib.rollout(Env(), failing, jax.random.key(0), ids, ids, chunk=2, max_steps=6)
+  out = suite_lib.rollout(env, failing, jax.random.key(0), ids, ids, chunk=2, max_steps=6)
   assert np.asarray(out["decode_failures"]).tolist() == [3, 1]  # 6 steps / chunk 2; episode 1 planned once
-  plain = suite_lib.rollout(Env(), lambda obs, rng: jnp.zeros((2, 2, 7)), jax.random.key(0), ids, ids, chunk=2,
+  plain = suite_lib.rollout(env, lambda obs, rng: jnp.zeros((2, 2, 7)), jax.random.key(0), ids, ids, chunk=2,
                             max_steps=6)
   assert np.asarray(plain["decode_failures"]).tolist() == [0, 0]
 

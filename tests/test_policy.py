@@ -140,34 +140,17 @@ def test_policy_fn_with_a_key_per_row_decodes_each_row_as_if_alone(policy):
 def test_rollout_gives_an_episode_the_same_noise_in_any_batch(policy):
   """envs.rollout folds (rng, task, init, step) into a key per episode: an episode's rollout is
   the same alone as beside others (eval --tasks=3 reproduces task 3 of the full table)."""
-  import flax
+  from _fixtures import fake_rollout_env
   from ddvla_jax.envs import suite as suite_lib
-
-  @flax.struct.dataclass
-  class State:  # the env integrates the actions: its final state records every chunk taken
-    task_ids: jax.Array
-    obs: dict
-    done: jax.Array
-    success: jax.Array
-    steps: jax.Array
-    total: jax.Array
-
-  class Env:
-    def reset(self, rng, task_ids, init_ids):
-      b = len(task_ids)
-      views = np.random.default_rng(0).integers(0, 255, (2, 2, 2, 16, 16, 3), dtype=np.uint8)  # per (task, init)
-      obs = {"images": jax.numpy.asarray(views[task_ids, init_ids]), "proprio": jax.numpy.zeros((b, 8))}
-      z = jax.numpy.zeros(b, jax.numpy.int32)
-      return State(task_ids=jax.numpy.asarray(task_ids), obs=obs, done=z > 0, success=z > 0, steps=z,
-                   total=jax.numpy.zeros((b, 7)))
-
-    def step(self, state, action):
-      return state.replace(steps=state.steps + 1, total=state.total + action)
+  views = np.random.default_rng(0).integers(0, 255, (2, 2, 2, 16, 16, 3), dtype=np.uint8)  # per (task, init)
+  # The env integrates the actions: its final state records every chunk taken.
+  env = fake_rollout_env(lambda t, i: {"images": jax.numpy.asarray(views[t, i]),
+                                       "proprio": jax.numpy.zeros((len(t), 8))})
 
   def run(tids, iids):
     tids, iids = np.asarray(tids, np.int32), np.asarray(iids, np.int32)
     fn = policy.policy_fn([INSTR[int(t)] for t in tids])
-    return np.asarray(suite_lib.rollout(Env(), fn, jax.random.key(3), tids, iids, chunk=2, max_steps=4)["state"].total)
+    return np.asarray(suite_lib.rollout(env, fn, jax.random.key(3), tids, iids, chunk=2, max_steps=4)["state"].total)
 
   many = run([0, 1, 1], [0, 0, 1])
   np.testing.assert_allclose(run([1], [1])[0], many[2], atol=1e-5)

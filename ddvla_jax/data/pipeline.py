@@ -9,7 +9,8 @@ can instead drop padded positions from the loss. Default: repeat + mask.
 
 Batches (numpy, per host):
   images          [B, V=2, h, w, 3] uint8   (V: image, wrist_image), resized to `image_size`
-  proprio         [B, 8] float32            state normalized with the proprio q01/q99 stats
+  proprio         [B, 8] float32            state normalized with the proprio q01/q99 stats ([B, 15]
+                                            with prev_action: the previous action after it)
   actions         [B, H, 7] float32         raw (the trainer tokenizes with ActionTokenizer on the stats)
   action_pad_mask [B, H] bool
   action_label_mask [B, H] bool             False where a label answers injected noise (below)
@@ -58,7 +59,7 @@ import numpy as np
 from ddvla_jax.data import stats as _stats
 from ddvla_jax.normalize import Normalizer
 from ddvla_jax.data.augment import augment, center_crop  # noqa: F401  (re-exported)
-from ddvla_jax.data.source import EpisodeSource, InMemoryEpisodes, as_source  # noqa: F401  (re-exported)
+from ddvla_jax.data.source import EpisodeSource, InMemoryEpisodes, WithPrevAction, as_source  # noqa: F401  (re-exported)
 from ddvla_jax.data.spec import IMAGE_KEYS, size_hw
 
 STATE_FORMAT = 1
@@ -83,10 +84,12 @@ class WindowDataset:
 
   def __init__(self, source: Union[EpisodeSource, str, os.PathLike, Sequence[dict]], *, horizon: int,
                stats: dict | None = None, image_size=None,
-               filter_noops: bool = False, noop_threshold: float = 1e-4):
+               filter_noops: bool = False, noop_threshold: float = 1e-4, prev_action: bool = False):
     if horizon < 1:
       raise ValueError(f"horizon must be >= 1; got {horizon}")
     self.source = as_source(source)
+    if prev_action:  # the proprio rows (and their stats) end with the previous action
+      self.source = WithPrevAction(self.source)
     self.horizon = int(horizon)
     self.image_size = None if image_size is None else size_hw(image_size)
     self.filter_noops = bool(filter_noops)
@@ -290,13 +293,14 @@ class DataIterator:
 def make_iterator(data, *, horizon: int, batch_size: int, image_size=None, stats: dict | None = None,
                   filter_noops: bool = False, seed: int = 0, shuffle: bool = True,
                   process_index: int | None = None, process_count: int | None = None,
-                  num_workers: int = 0, prefetch: int = 2) -> DataIterator:
+                  num_workers: int = 0, prefetch: int = 2, prev_action: bool = False) -> DataIterator:
   """One call from data (dataset dir, episode list or source) to a resumable batch iterator.
 
   Stats are computed once (cached in the dataset dir) unless given; the
   iterator exposes `.stats` (save them next to checkpoints with
   `stats.save_stats`) and `.instructions` (the table `instruction_ids` index).
   """
-  ds = WindowDataset(data, horizon=horizon, stats=stats, image_size=image_size, filter_noops=filter_noops)
+  ds = WindowDataset(data, horizon=horizon, stats=stats, image_size=image_size, filter_noops=filter_noops,
+                     prev_action=prev_action)
   return DataIterator(ds, batch_size=batch_size, seed=seed, shuffle=shuffle, process_index=process_index,
                       process_count=process_count, num_workers=num_workers, prefetch=prefetch)

@@ -78,18 +78,21 @@ def run_episode(env, policy, init_state: int, protocol: Protocol, record: bool =
   t0 = time.time()
   obs = env.reset(init_state)
   frames = [env.frames()] if record else None
-  queue: List[np.ndarray] = []
+  queue: List[Tuple[np.ndarray, np.ndarray]] = []  # (env action, the policy's action it came from)
+  prev = np.zeros(7, np.float32)  # the last executed action in the policy's convention; none yet
   success, steps, queries = False, 0, 0
   while steps < env.max_steps:
     if not queue:
-      chunk = np.asarray(policy.act({"images": obs["images"], "proprio": obs["proprio"],
+      chunk = np.asarray(policy.act({"images": obs["images"], "proprio": obs["proprio"], "prev_action": prev,
                                      "instruction": env.instruction},
                                     query_seed(protocol.seed, env.task_id, init_state, queries)))
       if chunk.shape != (h, 7):
         raise ValueError(f"{type(policy).__name__}.act returned shape {chunk.shape}; expected [H={h}, 7]")
-      queue = list(libero_env.to_env_action(chunk[:n_exec], protocol.gripper))
+      queue = list(zip(libero_env.to_env_action(chunk[:n_exec], protocol.gripper), chunk[:n_exec]))
       queries += 1
-    obs, success = env.step(queue.pop(0))
+    action, prev = queue.pop(0)
+    prev = np.asarray(prev, np.float32)
+    obs, success = env.step(action)
     steps += 1
     if record:
       frames.append(env.frames())

@@ -498,6 +498,7 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   """Runs policy + env for max_steps control steps inside one lax.scan.
 
   policy_fn(obs, keys) -> actions [B, chunk, 7], or (actions, decoded [B] bool)
+  (obs: the env's, plus "prev_action" [B, 7], the last executed action, zeros at the start)
   for a policy whose output can fail to decode (the FAST head); it is called
   every `replan` steps (default: chunk) and its chunk executed open loop.
   `keys` is a PRNG key array [B], one per episode: fold_in(rng, task, init, control
@@ -539,10 +540,13 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
     raise ValueError(f"film must be batch indices in [0, {B}); got {np.asarray(film).tolist()}")
 
   def body(carry, t):
-    state, buf, failures = carry
+    state, buf, failures, prev = carry
 
     def plan(_):
-      out = policy_fn(state.obs, jax.vmap(jax.random.fold_in, (0, None))(episode_keys, t))
+      # obs["prev_action"]: the last executed action, zeros before the first (data/source.previous_actions);
+      # a policy that does not read it ignores it.
+      obs = dict(state.obs, prev_action=prev)
+      out = policy_fn(obs, jax.vmap(jax.random.fold_in, (0, None))(episode_keys, t))
       a, decoded = out if isinstance(out, tuple) else (out, jnp.ones((B,), bool))
       if a.shape != (B, chunk, ACTION_DIM):
         raise ValueError(f"policy_fn must return [B, chunk, 7] = ({B}, {chunk}, 7), got {a.shape}")
@@ -562,12 +566,13 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
         step_trace["proprio"] = new.obs["proprio"]
       if getattr(new, "data", None) is not None:
         step_trace["xpos"] = new.data.xpos
-    return (new, buf, failures), (frames, step_trace)
+    return (new, buf, failures, action), (frames, step_trace)
 
-  carry0 = (state, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
+  carry0 = (state, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32),
+            jnp.zeros((B, ACTION_DIM), jnp.float32))
   # The reset body positions, for Env.failure_modes (env-like test doubles without MJX data have none).
   init_xpos = getattr(getattr(state, "data", None), "xpos", None)
-  (state, _, failures), (frames, step_trace) = jax.lax.scan(body, carry0, jnp.arange(max_steps))
+  (state, _, failures, _), (frames, step_trace) = jax.lax.scan(body, carry0, jnp.arange(max_steps))
   out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
   if init_xpos is not None:
     out["init_xpos"] = init_xpos

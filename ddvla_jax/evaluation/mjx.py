@@ -226,6 +226,7 @@ def _first_observations(env, tids, iids, instructions, seed) -> Dict[str, Any]:
   """The observations at reset of episodes (tids[i], iids[i]), as `Policy.infer` takes them."""
   state = env.reset(jax.random.key(seed), jnp.asarray(tids), jnp.asarray(iids))
   return {"images": np.asarray(state.obs["images"]), "proprio": np.asarray(state.obs["proprio"]),
+          "prev_action": np.zeros((len(tids), 7), np.float32),  # nothing executed yet
           "instruction": list(instructions)}
 
 

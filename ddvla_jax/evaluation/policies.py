@@ -3,7 +3,9 @@
 A harness policy has `image_size`, `num_views`, `horizon`, `info()` and
 
     act(obs, seed) -> actions [H, 7] float32   # obs: {"images": [V, S, S, 3] uint8,
-                                               #       "proprio": [P] float32 (raw), "instruction": str}
+                                               #       "proprio": [P] float32 (raw), "instruction": str,
+                                               #       "prev_action": [7] float32 (optional: the last
+                                               #       executed action, zeros at the start)}
 
 one observation at a time (one env per worker), the unit of the openpi protocol. The
 seed is an int in [0, 2**32): `LocalPolicy` decodes with `jax.random.key(seed)` and the
@@ -44,6 +46,10 @@ def check_observation(obs: Dict[str, Any], image_size: int, num_views: int, prop
     raise ValueError(f"obs['proprio'] must be [{proprio_dim or 'P'}] float32; got {proprio.shape} {proprio.dtype}")
   if not isinstance(instr, str):
     raise ValueError(f"obs['instruction'] must be a str; got {instr!r:.80}")
+  if "prev_action" in obs:
+    prev = np.asarray(obs["prev_action"])
+    if prev.shape != (ACTION_DIM,) or prev.dtype != np.float32:
+      raise ValueError(f"obs['prev_action'] must be [{ACTION_DIM}] float32; got {prev.shape} {prev.dtype}")
 
 
 # ------------------------------------------------------------------ in process
@@ -59,6 +65,8 @@ class LocalPolicy:
     check_observation(obs, self.image_size, self.num_views)
     batch = {"images": np.asarray(obs["images"])[None], "proprio": np.asarray(obs["proprio"])[None],
              "instruction": [obs["instruction"]]}
+    if "prev_action" in obs:
+      batch["prev_action"] = np.asarray(obs["prev_action"])[None]
     out = self.policy.infer(batch, rng=jax.random.key(int(seed)))
     return np.asarray(out, np.float32)[0]
 
@@ -126,6 +134,11 @@ class ServerPolicy:
     check_observation(obs, self.image_size, self.num_views, m.get("state_dim"))
     request = {key: np.asarray(obs["images"][v]) for v, key in enumerate(m["camera_keys"])}
     request[m["state_key"]] = np.asarray(obs["proprio"])
+    if m.get("prev_action_key"):  # the served model reads the last executed action
+      if "prev_action" not in obs:
+        raise ValueError(f"the policy server reads the previous action ({m['prev_action_key']!r}); "
+                         "obs lacks 'prev_action'")
+      request[m["prev_action_key"]] = np.asarray(obs["prev_action"])
     request[m["prompt_key"]] = obs["instruction"]
     request[m.get("seed_key", "seed")] = int(seed)
     try:

@@ -44,7 +44,7 @@ from ddvla_jax.models import vit as vit_lib
 
 Array = jax.Array
 ACTION_HEADS = ("tokens", "flow")
-_OMIT_AT_DEFAULT = {"action_head": "tokens", "action_tokens": 0}
+_OMIT_AT_DEFAULT = {"action_head": "tokens", "action_tokens": 0, "prev_action": False}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +63,10 @@ class VLAConfig:
   attention: str = "prefix_causal_actions_bidirectional"
   action_head: str = "tokens"     # "tokens" (K-way logits per slot) | "flow" (H continuous tokens, velocity)
   action_tokens: int = 0          # token block length L; 0 = H x D (one token per action value)
+  # The proprio token also reads the previous executed action (action_dim raw dims after the state;
+  # zeros at an episode's start): a frame and a state can look alike on the way up and on the way
+  # down, the last command cannot. proprio_dim counts both parts (state_dim + action_dim).
+  prev_action: bool = False
 
   def __post_init__(self):
     if self.attention not in masking.ATTENTION_MODES:
@@ -78,6 +82,15 @@ class VLAConfig:
     for name in ("num_views", "action_dim", "horizon", "num_bins", "max_prompt_len"):
       if getattr(self, name) < 1:
         raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+    if self.prev_action and self.proprio_dim <= self.action_dim:
+      raise ValueError(f"prev_action=True needs proprio_dim = state dims + action_dim ({self.action_dim}); "
+                       f"got proprio_dim={self.proprio_dim}")
+
+  @property
+  def state_dim(self) -> int:
+    """Dims of the robot state an observation carries (`obs["proprio"]`): proprio_dim, less the
+    previous action's action_dim when `prev_action`."""
+    return self.proprio_dim - (self.action_dim if self.prev_action else 0)
 
   @property
   def action_len(self) -> int:

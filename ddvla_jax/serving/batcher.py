@@ -47,7 +47,8 @@ class Request:
 
   Attributes:
     images: `[V, H, W, 3] uint8` (V = the model's views, H x W = the batcher's image shape).
-    state: `[P] float32` raw proprio (P = `config.proprio_dim`, or 1 zero when the model has none).
+    state: `[P] float32` the model's raw proprio (P = `config.proprio_dim`: the state, then the previous
+      action for a `prev_action` model; `policy.proprio_input`), or 1 zero when the model has none.
     prompt_ids: `[Tp] int32`, prompt_valid: `[Tp] bool` (Tp = `config.max_prompt_len`).
     seed: decoding seed, 0 <= seed < 2**32; the row's key is `jax.random.key(seed)`.
   """

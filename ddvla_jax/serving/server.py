@@ -29,6 +29,7 @@ import websockets
 from websockets.asyncio.server import ServerConnection, serve
 
 from ddvla_jax import text
+from ddvla_jax import policy as policy_lib
 from ddvla_jax.policy import Policy
 from ddvla_jax.serving import wire
 from ddvla_jax.serving.batcher import Batcher, Closed, Overloaded, Request
@@ -54,9 +55,12 @@ class KeyMap:
   image_keys: Tuple[str, ...] = DEFAULT_IMAGE_KEYS
   state_key: str = "observation/state"
   prompt_key: str = "prompt"
+  # The last executed action, for a model trained with model.prev_action (zeros at an episode's
+  # start); a model without it ignores the key.
+  prev_action_key: str = "observation/prev_action"
 
   def keys(self) -> Tuple[str, ...]:
-    return self.image_keys + (self.state_key, self.prompt_key, SEED_KEY)
+    return self.image_keys + (self.state_key, self.prev_action_key, self.prompt_key, SEED_KEY)
 
 
 def _describe(x: Any) -> str:
@@ -128,7 +132,8 @@ class PolicyServer:
         "server": "ddvla_jax", "protocol": "openpi-websocket-msgpack-numpy",
         "action_horizon": c.horizon, "action_dim": c.action_dim,
         "camera_keys": list(self.keys.image_keys), "image_shape": [*self.image_shape, 3], "image_dtype": "uint8",
-        "model_image_size": c.image_size, "state_key": self.keys.state_key, "state_dim": c.proprio_dim,
+        "model_image_size": c.image_size, "state_key": self.keys.state_key, "state_dim": c.state_dim,
+        "prev_action_key": self.keys.prev_action_key if c.prev_action else None,
         "prompt_key": self.keys.prompt_key, "max_prompt_tokens": c.max_prompt_len,
         "prompt_overflow": self.prompt_overflow, "seed_key": SEED_KEY, "default_seed": 0,
         "decoder": p.decoder, "decode_config": p.decode_config.to_dict(), "checkpoint_step": p.step, "weights": p.weights,
@@ -164,14 +169,19 @@ class PolicyServer:
         raise RequestError(f"{key!r} must be a uint8 array of shape {want}; got {_describe(img)}")
       views.append(img)
     if c.proprio_dim:
-      if k.state_key not in obs:
-        raise RequestError(f"missing {k.state_key!r} (float [{c.proprio_dim}])")
-      st = obs[k.state_key]
-      if not isinstance(st, np.ndarray) or st.shape != (c.proprio_dim,) or st.dtype.kind not in "iuf":
-        raise RequestError(f"{k.state_key!r} must be a float array of shape ({c.proprio_dim},); got {_describe(st)}")
-      state = st.astype(np.float32)
-      if not np.all(np.isfinite(state)):
-        raise RequestError(f"{k.state_key!r} contains NaN or Inf: {st.tolist()}")
+      parts = [(k.state_key, c.state_dim, "")] + ([(k.prev_action_key, c.action_dim, ", the last executed action: "
+                                                    "zeros at an episode's start")] if c.prev_action else [])
+      vals = []
+      for key, dim, what in parts:
+        if key not in obs:
+          raise RequestError(f"missing {key!r} (float [{dim}]{what})")
+        st = obs[key]
+        if not isinstance(st, np.ndarray) or st.shape != (dim,) or st.dtype.kind not in "iuf":
+          raise RequestError(f"{key!r} must be a float array of shape ({dim},); got {_describe(st)}")
+        vals.append(st.astype(np.float32))
+        if not np.all(np.isfinite(vals[-1])):
+          raise RequestError(f"{key!r} contains NaN or Inf: {st.tolist()}")
+      state = policy_lib.proprio_input(c, *vals)  # the model's raw proprio [proprio_dim]
     else:
       state = np.zeros((1,), np.float32)  # the model has no proprio token; a sent state is unused
     if k.prompt_key not in obs:
