@@ -64,6 +64,8 @@ if [ "${TRAIN:-1}" != 0 ]; then
   esac
 fi
 t1=$(date +%s)
+# Copied before the eval: a call cut during the eval still returns the training metrics (one lost them).
+[ -f "$WD/metrics.jsonl" ] && cp "$WD/metrics.jsonl" "$OUT/train_metrics.jsonl"
 if [ -n "$prewarm" ]; then  # (also with EVAL=0: the cache it fills serves the next call's eval)
   touch "$trained"; wait "$prewarm" || true; rm -f "$trained"
 fi
@@ -83,7 +85,6 @@ if [ "${DIAGNOSE:-0}" = 1 ]; then  # held-out token accuracy per task (fresh dem
     --out="$OUT/heldout_$SUITE.json" || echo "diagnose exited with $?"
 fi
 t2=$(date +%s)
-cp "$WD/metrics.jsonl" "$OUT/train_metrics.jsonl"
 python3 - "$OUT" "$WD" "$t0" "$t1" "$t2" "$CONFIG $SUITE" <<'PY'
 import json, sys
 import jax
