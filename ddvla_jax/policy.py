@@ -266,9 +266,9 @@ class Policy:
   def validate(self, obs: Dict[str, Any]) -> None:
     """Raises ValueError naming the bad field, its shape/dtype and the expected one."""
     c = self.config
-    keys = ("images", "instruction") + (("proprio",) if c.proprio_dim else ()) + (
-        ("prev_action",) if c.prev_action else ())
-    for key in keys:
+    lowdim = dict(([("proprio", c.state_dim)] if c.proprio_dim else []) +
+                  ([("prev_action", c.action_dim)] if c.prev_action else []))  # key -> its dims
+    for key in ("images", "instruction", *lowdim):
       if key not in obs:
         extra = f", prev_action [B, {c.action_dim}] float32 (zeros at an episode's start)" if c.prev_action else ""
         raise ValueError(f"obs lacks {key!r}; expected keys images [B, V, H, W, 3] uint8, "
@@ -285,8 +285,7 @@ class Policy:
     instr = obs["instruction"]
     if isinstance(instr, str) or len(instr) != b or not all(isinstance(s, str) for s in instr):
       raise ValueError(f"obs['instruction'] must be a list of {b} strings (one per image row); got {instr!r:.80}")
-    for key, dim in ((("proprio", c.state_dim),) if c.proprio_dim else ()) + (
-        (("prev_action", c.action_dim),) if c.prev_action else ()):
+    for key, dim in lowdim.items():
       p = obs[key]
       if tuple(np.shape(p)) != (b, dim):
         raise ValueError(f"obs[{key!r}] must be [B={b}, {dim}] float32; got shape {tuple(np.shape(p))}")

@@ -39,7 +39,7 @@ import ml_collections
 import numpy as np
 
 from ddvla_jax import checkpoints, compile_cache, decoding, fileio, sharding, text, train_step as ts
-from ddvla_jax.data.spec import ACTION_DIM
+from ddvla_jax.data.spec import ACTION_DIM, STATE_DIM
 from ddvla_jax.models import vit as vit_lib
 from ddvla_jax.models import vla as vla_lib
 from ddvla_jax.policy_spec import PolicySpec, codec_for_objective
@@ -298,9 +298,9 @@ def _prev_action(m) -> bool:
 
 
 def _proprio_dim(m, action_dim: int) -> int:
-  """The proprio token's input dims: the 8-D robot state, plus the previous action's with prev_action."""
+  """The proprio token's input dims: the robot state's, plus the previous action's with prev_action."""
   prev = _prev_action(m)  # (refuses prev_action without the token first)
-  return (8 + (action_dim if prev else 0)) if m.proprio else 0
+  return (STATE_DIM + (action_dim if prev else 0)) if m.proprio else 0
 
 
 def _token_frequency(src, action_tok: ActionTokenizer) -> np.ndarray:
@@ -462,7 +462,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
   iterator = pipeline.make_iterator(
       data_path, horizon=cfg.model.horizon, batch_size=cfg.train.batch_size // jax.process_count(),
       image_size=base_cfg.image_size or None, filter_noops=cfg.data.filter_noops, seed=cfg.seed,
-      num_workers=cfg.data.num_workers, prev_action=bool(cfg.model.get("prev_action", False)))
+      num_workers=cfg.data.num_workers, prev_action=_prev_action(cfg.model))
   stats = iterator.stats
   bins = ActionTokenizer.from_stats(stats["action"]["q01"], stats["action"]["q99"],
                                     binary_dims=stats["action"].get("gripper_dims", (6,)))

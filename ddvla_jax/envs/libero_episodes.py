@@ -20,6 +20,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ddvla_jax.data.spec import ACTION_DIM
 from ddvla_jax.envs import libero as libero_env
 from ddvla_jax.evaluation import DEFAULT_SEED
 
@@ -79,7 +80,7 @@ def run_episode(env, policy, init_state: int, protocol: Protocol, record: bool =
   obs = env.reset(init_state)
   frames = [env.frames()] if record else None
   queue: List[Tuple[np.ndarray, np.ndarray]] = []  # (env action, the policy's action it came from)
-  prev = np.zeros(7, np.float32)  # the last executed action in the policy's convention; none yet
+  prev = np.zeros(ACTION_DIM, np.float32)  # the last executed action in the policy's convention; none yet
   success, steps, queries = False, 0, 0
   while steps < env.max_steps:
     if not queue:

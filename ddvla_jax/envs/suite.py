@@ -540,12 +540,13 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
     raise ValueError(f"film must be batch indices in [0, {B}); got {np.asarray(film).tolist()}")
 
   def body(carry, t):
-    state, buf, failures, prev = carry
+    state, buf, failures = carry
 
     def plan(_):
-      # obs["prev_action"]: the last executed action, zeros before the first (data/source.previous_actions);
-      # a policy that does not read it ignores it.
-      obs = dict(state.obs, prev_action=prev)
+      # obs["prev_action"]: the last executed action (data/source.previous_actions). A plan at step t
+      # follows the old chunk's entry replan - 1, and the buffer starts as zeros, so that entry is
+      # also the "nothing executed yet" of step 0. A policy that does not read it ignores it.
+      obs = dict(state.obs, prev_action=buf[:, replan - 1])
       out = policy_fn(obs, jax.vmap(jax.random.fold_in, (0, None))(episode_keys, t))
       a, decoded = out if isinstance(out, tuple) else (out, jnp.ones((B,), bool))
       if a.shape != (B, chunk, ACTION_DIM):
@@ -566,13 +567,12 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
         step_trace["proprio"] = new.obs["proprio"]
       if getattr(new, "data", None) is not None:
         step_trace["xpos"] = new.data.xpos
-    return (new, buf, failures, action), (frames, step_trace)
+    return (new, buf, failures), (frames, step_trace)
 
-  carry0 = (state, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32),
-            jnp.zeros((B, ACTION_DIM), jnp.float32))
+  carry0 = (state, jnp.zeros((B, chunk, ACTION_DIM), jnp.float32), jnp.zeros((B,), jnp.int32))
   # The reset body positions, for Env.failure_modes (env-like test doubles without MJX data have none).
   init_xpos = getattr(getattr(state, "data", None), "xpos", None)
-  (state, _, failures, _), (frames, step_trace) = jax.lax.scan(body, carry0, jnp.arange(max_steps))
+  (state, _, failures), (frames, step_trace) = jax.lax.scan(body, carry0, jnp.arange(max_steps))
   out = dict(success=state.success, done=state.done, steps=state.steps, decode_failures=failures, state=state)
   if init_xpos is not None:
     out["init_xpos"] = init_xpos

@@ -36,6 +36,7 @@ from ddvla_jax.evaluation import results as results_lib
 from ddvla_jax.evaluation.policies import CheckpointPolicy, decoder_info
 from ddvla_jax.evaluation.results import EvalError
 from ddvla_jax.evaluation.table import format_table
+from ddvla_jax.data.spec import ACTION_DIM
 
 _PERTURBATION = flags.DEFINE_string("perturbation", None, "OOD perturbation of the MJX suite: lang | vision | "
                                     "layout, or a '+'-join (docs/mjx_envs.md).")
@@ -226,7 +227,7 @@ def _first_observations(env, tids, iids, instructions, seed) -> Dict[str, Any]:
   """The observations at reset of episodes (tids[i], iids[i]), as `Policy.infer` takes them."""
   state = env.reset(jax.random.key(seed), jnp.asarray(tids), jnp.asarray(iids))
   return {"images": np.asarray(state.obs["images"]), "proprio": np.asarray(state.obs["proprio"]),
-          "prev_action": np.zeros((len(tids), 7), np.float32),  # nothing executed yet
+          "prev_action": np.zeros((len(tids), ACTION_DIM), np.float32),  # nothing executed yet
           "instruction": list(instructions)}
 
 
