@@ -36,9 +36,12 @@ _PRESETS = {
     # EMA 0.999: over training seeds 0, 1 and 2 the EMA params tie the same runs' trained params (46.3 +- 11.7
     # vs 45.7 +- 7.8; per seed -6.8, -3.0 and +11.8 points); kept since it never changes the training and every
     # run then gives both numbers (benchmarks/results/mjx_spatial_mini_5k_seed{0,1,2}_ema_cpu/)
+    # The previous executed action in the proprio token (model.prev_action, since 2026-12-24): paired on the same
+    # training seeds, 46.4 -> 60.0% (seed 0) and 60.6 -> 71.8% (seed 2), sign-test z 4.4 and 4.7; it removes the
+    # carried bowl lifted again at a chunk's first action (benchmarks/results/mjx_spatial_mini_prevaction_5k_seed*_cpu/)
     "mini": {"data.render_size": 64, "data.num_workers": 0, "data.augment": False, "optim.learning_rate": 3e-3,
              "optim.warmup_steps": 100, "optim.b2": 0.99, "optim.ema_decay": 0.999, "train.steps": 5000,
-             "train.batch_size": 32, "train.log_every": 50, "train.save_every": 500},
+             "train.batch_size": 32, "train.log_every": 50, "train.save_every": 500, "model.prev_action": True},
     "small": {},
     "smol": {},  # the small preset's settings; its tokenizer and template are set in get_config
     "openvla_7b": {"model.dtype": "bfloat16", "model.remat": True, "model.freeze_vision": True,

@@ -26,6 +26,7 @@ def test_mini_config_loss_falls_on_a_fixed_tiny_dataset(tmp_path, tiny_dataset):
   assert last < 0.85 * first, (first, last)   # measured: 5.1 -> 3.7 over 40 steps
   model = json.loads((wd / "meta" / "model_config.json").read_text())
   assert model["vision"][0]["image_size"] == 64 and model["llm"]["hidden_size"] == 128
+  assert model.get("prev_action") is True  # the recipe feeds the previous action (configs/base.py)
 
 
 @pytest.mark.slow  # ~60 s on an idle 2-core CPU (150 s loaded): 128 px towers
