@@ -37,7 +37,7 @@ _PRESETS = {
     # vs 45.7 +- 7.8; per seed -6.8, -3.0 and +11.8 points); kept since it never changes the training and every
     # run then gives both numbers (benchmarks/results/mjx_spatial_mini_5k_seed{0,1,2}_ema_cpu/)
     # The previous executed action in the proprio token (model.prev_action, since 2026-12-24): paired on the same
-    # training seeds, 46.4 -> 60.0% (seed 0) and 60.6 -> 71.8% (seed 2), sign-test z 4.4 and 4.7; it removes the
+    # training seeds, 46.4 -> 60.0%, 32.0 -> 68.4% and 60.6 -> 71.8% (seeds 0, 1, 2; 66.7 +- 5.0); it removes the
     # carried bowl lifted again at a chunk's first action (benchmarks/results/mjx_spatial_mini_prevaction_5k_seed*_cpu/)
     "mini": {"data.render_size": 64, "data.num_workers": 0, "data.augment": False, "optim.learning_rate": 3e-3,
              "optim.warmup_steps": 100, "optim.b2": 0.99, "optim.ema_decay": 0.999, "train.steps": 5000,

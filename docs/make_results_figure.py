@@ -45,6 +45,7 @@ RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("mini 5k, conv stem (its EMA)", ("mjx_spatial_mini_5k_conv_seed2_cpu:eval_spatial_ema",)),
     ("mini 5k, patch 8 (its EMA)", ("mjx_spatial_mini_p8_5k_seed2_cpu:eval_spatial_ema",)),
     ("mini 5k + previous action (its EMA)", ("mjx_spatial_mini_prevaction_5k_seed0_cpu:eval_spatial_ema",
+                                             "mjx_spatial_mini_prevaction_5k_seed1_cpu:eval_spatial_ema",
                                              "mjx_spatial_mini_prevaction_5k_seed2_cpu:eval_spatial_ema")),
     ("mini d192, 3k (same wall)", ("mjx_spatial_mini_w192_3k_cpu",)),
     ("small 3k, step 3000", ("mjx_spatial_small_3k_h200", "mjx_spatial_small_3k_seed1_h100:eval_spatial_params",
