@@ -29,6 +29,7 @@ import numpy as np
 from absl import app, flags, logging
 
 from ddvla_jax import checkpoints, compile_cache
+from ddvla_jax.data.spec import ACTION_DIM
 from ddvla_jax.hardware import device_name
 from ddvla_jax.evaluation import DEFAULT_SEED
 from ddvla_jax.evaluation import flags as eval_flags
@@ -36,7 +37,6 @@ from ddvla_jax.evaluation import results as results_lib
 from ddvla_jax.evaluation.policies import CheckpointPolicy, decoder_info
 from ddvla_jax.evaluation.results import EvalError
 from ddvla_jax.evaluation.table import format_table
-from ddvla_jax.data.spec import ACTION_DIM
 
 _PERTURBATION = flags.DEFINE_string("perturbation", None, "OOD perturbation of the MJX suite: lang | vision | "
                                     "layout, or a '+'-join (docs/mjx_envs.md).")
