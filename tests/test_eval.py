@@ -35,6 +35,7 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
   # The batched rollout shows a bar over its control steps while it runs (8 steps here).
   assert "eval spatial" in p.stderr and "8/8" in p.stderr and "/4 done" in p.stderr, p.stderr[-1500:]
   r1 = results_lib.read_results(str(out1 / "results.json"))  # the shared schema, checked again
+  assert not (out1 / "results.partial.json").exists()  # the progress file goes once the results are complete
   assert r1["benchmark"] == "mjx" and r1["perturbation"] is None
   assert r1["suite"] == "spatial" and r1["episodes"] == 4 and r1["checkpoint_step"] == 16
   assert [t["task_id"] for t in r1["tasks"]] == [0, 3]
@@ -91,6 +92,44 @@ def test_eval_writes_its_results_before_the_videos(workdir, tmp_path, env_vars):
   assert err.startswith("error: ") and str(tmp_path / "r") in err, p.stderr[-2000:]  # one line naming the path
   r = results_lib.read_results(str(tmp_path / "r.json"))
   assert r["episodes"] == 4 and r["workdir"] == str(workdir) and f"wrote {tmp_path / 'r.json'}" in p.stdout
+
+
+@pytest.mark.slow  # a rollout of its own (another length): one more compile
+def test_a_killed_eval_leaves_what_it_had_finished(workdir, tmp_path, env_vars):
+  """A job's time limit killed a GPU eval of the long suite at control step 400 of 520, with 72 of its 73
+  finished episodes succeeded, and it wrote nothing (2026-12-24). While the rollout runs, the eval keeps
+  `results.partial.json` beside its results file; SIGKILL (no handler runs) once the file exists."""
+  import signal
+  import subprocess
+  import sys
+  import time
+  from _fixtures import REPO
+  out = tmp_path / "cut"
+  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1", **env_vars)
+  env.pop("XLA_FLAGS", None)
+  proc = subprocess.Popen([sys.executable, "-m", "ddvla_jax.eval", f"--workdir={workdir}", "--suite=spatial",
+                           "--tasks=0,3", "--episodes_per_task=2", "--max_steps=2000", "--seed=3", f"--out={out}",
+                           "--nofigure"], cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+  partial = out / "results.partial.json"
+  try:
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+      if partial.exists() and json.loads(partial.read_text())["control_step"] > 0:
+        break
+      time.sleep(0.2)
+    assert proc.poll() is None, proc.stderr.read().decode()[-3000:]  # still running: the kill is mid-rollout
+    proc.send_signal(signal.SIGKILL)
+  finally:
+    proc.kill()
+    proc.wait()
+  p = json.loads(partial.read_text())
+  assert p["partial"] is True and p["suite"] == "spatial" and p["checkpoint_step"] == 16 and p["max_steps"] == 2000
+  assert 0 < p["control_step"] < 2000 and p["episodes"] == 4
+  assert [(t["task_id"], t["episodes"]) for t in p["tasks"]] == [(0, 2), (3, 2)]
+  assert all(0 <= t["successes"] <= t["done"] <= 2 for t in p["tasks"])
+  lo, hi = p["success_rate_bounds"]
+  assert lo == p["successes"] / 4 and hi == (p["successes"] + 4 - p["episodes_done"]) / 4
+  assert not (out / "results.json").exists()
 
 
 @pytest.mark.slow  # two evals (the second from the compile cache): ~40 s more than the test above

@@ -263,3 +263,41 @@ def test_libero_results_record_whether_gpu_ops_were_deterministic(monkeypatch):
   for flags, expected in (("", False), ("--xla_gpu_deterministic_ops=true", True)):
     monkeypatch.setenv("XLA_FLAGS", flags)
     assert _run()["xla_deterministic_ops"] is expected
+
+
+# ---------------------------------------------------------------- an MJX eval that is cut keeps what it had
+
+def test_the_rollout_reports_which_episodes_have_finished():
+  """`progress` gets per-episode flags at every policy query: episode 0 ends after 3 steps, episode 1
+  runs on; 2-step chunks are planned at steps 0, 2, 4."""
+  import jax
+  import jax.numpy as jnp
+  from _fixtures import fake_rollout_env
+  from ddvla_jax.envs import suite as suite_lib
+  env = fake_rollout_env(done_after=[3, 100])
+  calls = []
+  suite_lib.rollout(env, lambda obs, keys: jnp.zeros((2, 2, 7)), jax.random.key(0), np.array([0, 1]),
+                    np.array([0, 0]), chunk=2, max_steps=6,
+                    progress=lambda t, d, s: calls.append((int(t), np.asarray(d).tolist(), np.asarray(s).tolist())))
+  jax.effects_barrier()
+  assert sorted(calls) == [(0, [False, False], [False, False]), (2, [False, False], [False, False]),
+                           (4, [True, False], [False, False])], calls
+
+
+def test_partial_results_count_per_task_and_bound_the_rate(tmp_path):
+  """A GPU eval of the long suite killed at control step 400 of 520 had 72 of 73 finished episodes
+  succeeded and wrote nothing (2026-12-24, benchmarks/results/mjx_long_small_3k_seed0_h200_cut/)."""
+  from ddvla_jax.evaluation import mjx as ev_mjx
+  tids = np.array([0, 0, 0, 2, 2, 2])
+  done = np.array([1, 1, 0, 1, 0, 0], bool)
+  success = np.array([1, 0, 0, 1, 0, 0], bool)
+  p = ev_mjx.partial_results({"suite": "long", "checkpoint_step": 2500}, ["a", "b", "c"], tids, 400, 520, done, success)
+  assert p["partial"] is True and p["suite"] == "long" and p["checkpoint_step"] == 2500
+  assert (p["control_step"], p["max_steps"], p["episodes"], p["episodes_done"], p["successes"]) == (400, 520, 6, 3, 2)
+  assert p["success_rate_bounds"] == [2 / 6, 5 / 6]  # the 3 running episodes may still succeed
+  assert p["tasks"] == [{"task_id": 0, "name": "a", "episodes": 3, "done": 2, "successes": 1},
+                        {"task_id": 2, "name": "c", "episodes": 3, "done": 1, "successes": 1}]
+  with pytest.raises(EvalError, match="lack keys"):  # never mistaken for a results file
+    results_lib.validate(p)
+  assert ev_mjx.partial_path(str(tmp_path / "r.json")) == str(tmp_path / "r.partial.json")
+  assert ev_mjx.partial_path(str(tmp_path / "eval" / "results.json")).endswith("eval/results.partial.json")

@@ -513,8 +513,9 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
   an env whose state has no MJX data), and frames [T, B, V, H, W, 3] if asked; `film` (batch indices, static) returns
   frames [T, len(film), V, H, W, 3] of those episodes only, so the filmed episodes are the
   scored ones and not a second rollout. `progress(step, done, success)` (host function,
-  optional) is called at every policy query with the control step and the episodes finished
-  and succeeded so far (`jax.debug.callback`: a long batched eval shows it is moving).
+  optional) is called at every policy query with the control step and which episodes have finished
+  and succeeded so far, done [B] and success [B] bool (`jax.debug.callback`: a long batched eval
+  shows it is moving, and a cut one keeps what it had).
   `trace` (off by default: the program and its outputs are then unchanged) adds `trace`, per-step
   arrays stacked over the scan: action [T, B, 7] (the action executed at step t; [..., 6] > 0
   commands the gripper closed) and, where the env has them, proprio [T, B, 8] (after the step: grip
@@ -555,7 +556,8 @@ def rollout(env: Env, policy_fn: Callable, rng, task_ids, init_ids, chunk: int =
 
     buf, failures = jax.lax.cond(t % replan == 0, plan, lambda _: (buf, failures), None)
     if progress is not None:
-      jax.lax.cond(t % replan == 0, lambda: jax.debug.callback(progress, t, state.done.sum(), state.success.sum()),
+      # Per-episode flags, not counts: a cut eval writes what each task had finished (evaluation/mjx.py).
+      jax.lax.cond(t % replan == 0, lambda: jax.debug.callback(progress, t, state.done, state.success),
                    lambda: None)
     action = buf[:, t % replan]
     new = env.step(state, action)

@@ -248,7 +248,7 @@ def traced_rollout(policy, suite: str, task_ids: Optional[Sequence[int]] = None,
   prompt = policy.encode_instructions(env.instructions(tids))
 
   def report(t, done, succeeded):
-    print(f"step {int(t)}/{max_steps}: {int(done)}/{len(tids)} done, {int(succeeded)} succeeded",
+    print(f"step {int(t)}/{max_steps}: {int(np.sum(done))}/{len(tids)} done, {int(np.sum(succeeded))} succeeded",
           file=sys.stderr, flush=True)
 
   run = jax.jit(lambda p, pr, r, t, i: envs.rollout(

@@ -13,11 +13,13 @@ on (`policy.source_image_size`). Writes `OUT/results.json` (the shared schema of
 `success_by_init`, and `decode_failures` in total and per task: chunks the policy's
 codec could not decode, 0 but for the FAST head), prints the table, and optionally rollout videos and the
 decoding-order figure. `--suite=all` also writes `all_step<N>.json`
-({"suites": {name: results}, "success_rate": mean}).
+({"suites": {name: results}, "success_rate": mean}). While a rollout runs, `OUT/results.partial.json`
+holds what it has finished (`partial_results`); a killed eval leaves it, a complete one removes it.
 """
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import sys
 import time
@@ -28,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags, logging
 
-from ddvla_jax import checkpoints, compile_cache
+from ddvla_jax import checkpoints, compile_cache, fileio
 from ddvla_jax.data.spec import ACTION_DIM
 from ddvla_jax.hardware import device_name
 from ddvla_jax.evaluation import DEFAULT_SEED
@@ -83,13 +85,31 @@ def episode_batch(policy, suite: str, *, perturbation: Optional[str] = None,
   return env, task_list, tids, iids, max_steps
 
 
+def partial_results(meta: Dict[str, Any], task_names: Sequence[str], tids: np.ndarray, t: int, max_steps: int,
+                    done: np.ndarray, success: np.ndarray) -> Dict[str, Any]:
+  """What an unfinished eval knows at control step `t` of `max_steps`: `meta` (suite, checkpoint, decoder,
+  ...) with `partial: True`, the episodes finished and succeeded in all and per task, and the bounds
+  on the success rate that the running episodes leave open ([succeeded, succeeded + running] / N).
+  tids, done, success: [N]. Not a results file (`results_lib.validate` would refuse it: no
+  per-episode outcomes), so nothing that reads results mistakes it for one."""
+  tids, done, success = np.asarray(tids), np.asarray(done, bool), np.asarray(success, bool)
+  n, won, running = len(tids), int(success.sum()), int((~done).sum())
+  tasks = [{"task_id": int(k), "name": task_names[int(k)], "episodes": int((tids == k).sum()),
+            "done": int(done[tids == k].sum()), "successes": int(success[tids == k].sum())}
+           for k in sorted(set(tids.tolist()))]
+  return dict(meta, partial=True, control_step=int(t), max_steps=int(max_steps), episodes=n,
+              episodes_done=int(done.sum()), successes=won,
+              success_rate_bounds=[won / n, (won + running) / n], tasks=tasks)
+
+
 def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                    task_ids: Optional[Sequence[int]] = None, episodes_per_task: int = 50, seed: int = DEFAULT_SEED,
                    replan: Optional[int] = None, max_steps: Optional[int] = None, image_size: Optional[int] = None,
                    out_dir: Optional[str] = None, video: bool = False, videos_per_task: int = 2,
                    figure: bool = True, token_freq: Optional[np.ndarray] = None,
                    decode_stats: bool = False, progress: bool = True, compile_only: bool = False,
-                   on_results: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
+                   on_results: Optional[Callable[[Dict[str, Any]], None]] = None,
+                   partial_path: Optional[str] = None) -> Dict[str, Any]:
   """Runs every (task, init state) of `suite` in one batch; returns the results dict.
 
   compile_only: compile the rollout and return {"suite", "compile_time_s", "compile_cache_hit"}
@@ -99,6 +119,9 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   on_results: called with the results dict as soon as it is complete, before the videos and the
     figure are written (the CLI writes the results file there: a failure or a cut later keeps it).
   progress: a bar over the control steps of the batched rollout (episodes done / succeeded).
+  partial_path: while the rollout runs, the `partial_results` of each policy query are written there
+    (atomically), and the file is removed once the results are complete: an eval that is killed (a
+    job's time limit) leaves what it had finished instead of nothing.
 
   image_size: env render size (default: `policy.source_image_size`, else the model's, at least 32).
   """
@@ -134,10 +157,13 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     # The compiled rollout reports to whichever bar is current (one compile serves every call).
     holder = {"bar": None}
 
-    def report(t, done, succeeded):
+    def report(t, done, succeeded):                                               # t, [N] bool, [N] bool
       if holder["bar"] is not None:
         holder["bar"].update(int(t) - holder["bar"].n)
-        holder["bar"].set_postfix_str(f"{int(done)}/{len(tids)} done, {int(succeeded)} succeeded", refresh=False)
+        holder["bar"].set_postfix_str(f"{int(np.sum(done))}/{len(tids)} done, {int(np.sum(succeeded))} succeeded",
+                                      refresh=False)
+      if holder.get("partial") is not None:
+        holder["partial"](int(t), np.asarray(done), np.asarray(succeeded))
 
     # The params and the prompt tokens are arguments, not closed-over constants (see Policy.policy_fn).
     run = jax.jit(lambda p, pr, r, t, i: envs.rollout(env, policy.policy_fn(prompt=pr, params=p, with_status=True),
@@ -153,12 +179,20 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     return {"suite": suite, "compile_time_s": compile_s, "compile_cache_hit": cache_hit}
   t0 = time.perf_counter()
   from tqdm import tqdm
-  with tqdm(total=steps, desc=f"eval {suite}", unit="step", disable=not progress or jax.process_index() != 0,
-            mininterval=2.0) as holder["bar"]:
-    out = compiled(policy.params, prompt, rng, tids_d, iids_d)
-    success = np.asarray(jax.device_get(out["success"]))                               # [N] bool
-    holder["bar"].update(steps - holder["bar"].n)
-  holder["bar"] = None
+  meta = {"benchmark": "mjx", "suite": suite, "perturbation": perturbation, "checkpoint_step": policy.step,
+          "weights": policy.weights, "decoder": decoder_info(policy), "seeds": {"rng": seed},
+          "device": device_name(), "date": datetime.date.today().isoformat()}
+  if partial_path and jax.process_index() == 0:
+    holder["partial"] = lambda t, done, succeeded: fileio.atomic_write(partial_path, json.dumps(
+        partial_results(meta, env.task_names, tids, t, steps, done, succeeded), indent=1) + "\n")
+  try:
+    with tqdm(total=steps, desc=f"eval {suite}", unit="step", disable=not progress or jax.process_index() != 0,
+              mininterval=2.0) as holder["bar"]:
+      out = compiled(policy.params, prompt, rng, tids_d, iids_d)
+      success = np.asarray(jax.device_get(out["success"]))                             # [N] bool
+      holder["bar"].update(steps - holder["bar"].n)
+  finally:
+    holder["bar"] = holder["partial"] = None
   failures = np.asarray(jax.device_get(out["decode_failures"]))                        # [N] int
   wall = time.perf_counter() - t0
   from ddvla_jax.envs.suite import FAILURE_MODES, failure_names
@@ -195,6 +229,8 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
   if on_results is not None:
     on_results(result)
+  if partial_path and os.path.exists(partial_path):  # the complete results supersede it
+    os.remove(partial_path)
   if out_dir:  # the folder is made only for what is written into it (videos, figure)
     if film:
       _write_videos(np.asarray(jax.device_get(out["frames"])), film, success,
@@ -257,6 +293,11 @@ def _write_figure(env, policy, tids, iids, instructions, token_freq, out_dir, se
                                 titles=obs["instruction"])
 
 
+def partial_path(results_path: str) -> str:
+  """Where the eval writing `results_path` (DIR/NAME.json) keeps its progress: DIR/NAME.partial.json."""
+  return results_path[:-len(".json")] + ".partial.json" if results_path.endswith(".json") else results_path + ".partial"
+
+
 def run(argv: Sequence[str]) -> Dict[str, Any]:
   """The CLI after flag parsing: evaluates each suite, writes and prints its results; returns {suite: results}."""
   from ddvla_jax import checkpoints
@@ -297,7 +338,7 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
                                 replan=eval_flags.REPLAN.value, max_steps=eval_flags.MAX_STEPS.value, out_dir=out_dir,
                                 video=eval_flags.VIDEO.value, videos_per_task=eval_flags.VIDEOS_PER_TASK.value,
                                 figure=_FIGURE.value, token_freq=freq, decode_stats=_DECODE_STATS.value,
-                                on_results=keep)
+                                on_results=keep, partial_path=partial_path(path))
   if len(suites) > 1:
     summary = {"suites": results, "success_rate": float(np.mean([r["success_rate"] for r in results.values()]))}
     path = results_lib.write_results(os.path.join(out_root, f"all_step{policy.step}.json"), summary)
