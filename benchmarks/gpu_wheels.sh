@@ -15,6 +15,15 @@ rm -rf .whl_mjx && mkdir .whl_mjx
 for name in "${keep[@]}"; do
   found=(.whl/"$name"-*.whl)
   [ -e "${found[0]}" ] || { echo "missing .whl/$name-*.whl: run bash ../shared/device/wheels.sh first" >&2; exit 1; }
-  ln -f "${found[@]}" .whl_mjx/
+  case $name in
+    # MuJoCo's viewer, studio, filament renderer, headers and test data (26.7 -> 8.5 MB) and MJX's test
+    # models (7.3 -> 0.7 MB) are never imported by a job: rewritten without them (benchmarks/slim_wheel.py),
+    # so that a compile cache fits beside the wheels. Checked on CPU with benchmarks/mjx_train_eval.sh
+    # (tiny, demos + train + eval + video) on these wheels alone.
+    mujoco) python3 benchmarks/slim_wheel.py "${found[0]}" ".whl_mjx/$(basename "${found[0]}")" mujoco/experimental/ \
+              mujoco/_render_filament mujoco/include/ mujoco/testdata/ mujoco/usd/ mujoco/sysid/ ;;
+    mujoco_mjx) python3 benchmarks/slim_wheel.py "${found[0]}" ".whl_mjx/$(basename "${found[0]}")" mujoco/mjx/test_data/ ;;
+    *) ln -f "${found[@]}" .whl_mjx/ ;;
+  esac
 done
 du -sh .whl_mjx

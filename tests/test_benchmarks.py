@@ -782,3 +782,34 @@ esac
   assert len(lines) == 2, r.stdout  # both evals, each its own file
   assert lines[0].startswith("partial: control step 400/520, 73/500 done, 72 succeeded; success between 14.4% "
                              "and 99.8%") and "eval_spatial_ema/results.partial.json" in lines[0], lines
+
+
+def test_slim_wheel_drops_members_and_their_record_lines(tmp_path):
+  """benchmarks/slim_wheel.py: the MuJoCo wheel without what an MJX job never imports, installable as a
+  whole wheel (its RECORD lists exactly what is left)."""
+  import subprocess
+  import sys
+  import zipfile
+  src, dst = tmp_path / "pkg-1.0-py3-none-any.whl", tmp_path / "out" / "pkg-1.0-py3-none-any.whl"
+  dst.parent.mkdir()
+  names = ["pkg/__init__.py", "pkg/core.py", "pkg/core_test.py", "pkg/experimental/viewer.py", "pkg/data/x.bin"]
+  with zipfile.ZipFile(src, "w") as z:
+    for n in names:
+      z.writestr(n, "x = 1\n")
+    z.writestr("pkg-1.0.dist-info/METADATA", "Metadata-Version: 2.1\nName: pkg\nVersion: 1.0\n")
+    z.writestr("pkg-1.0.dist-info/WHEEL", "Wheel-Version: 1.0\nGenerator: test\nRoot-Is-Purelib: true\nTag: py3-none-any\n")
+    z.writestr("pkg-1.0.dist-info/RECORD", "".join(f"{n},,\n" for n in names) + "pkg-1.0.dist-info/METADATA,,\n"
+               "pkg-1.0.dist-info/WHEEL,,\npkg-1.0.dist-info/RECORD,,\n")
+  r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "slim_wheel.py"), str(src), str(dst),
+                      "pkg/experimental/", "pkg/data/"], capture_output=True, text=True, check=True)
+  assert "3 members dropped, 5 kept" in r.stdout, r.stdout
+  with zipfile.ZipFile(dst) as z:
+    assert sorted(z.namelist()) == ["pkg-1.0.dist-info/METADATA", "pkg-1.0.dist-info/RECORD", "pkg-1.0.dist-info/WHEEL",
+                                    "pkg/__init__.py", "pkg/core.py"]
+    record = [l.split(",")[0] for l in z.read("pkg-1.0.dist-info/RECORD").decode().splitlines()]
+  assert record == ["pkg/__init__.py", "pkg/core.py", "pkg-1.0.dist-info/METADATA", "pkg-1.0.dist-info/WHEEL",
+                    "pkg-1.0.dist-info/RECORD"]
+  # pip installs it as a whole wheel
+  subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-index", "--no-deps", "--target",
+                  str(tmp_path / "site"), str(dst)], check=True, capture_output=True)
+  assert (tmp_path / "site" / "pkg" / "core.py").exists() and not (tmp_path / "site" / "pkg" / "experimental").exists()
