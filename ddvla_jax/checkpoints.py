@@ -212,35 +212,20 @@ def identity_diff(workdir: str, current: Dict[str, Any]) -> List[str]:
     if old == new:
       continue
     keys = _leaf_diff(old, new)
-    if name == "model_config.json":  # the wording the compatibility check always used
+    if name == "model_config.json":
       top = sorted({k.split(".")[0] for k in keys})
-      out.append(f"incompatible model config (fields differ: {top})")
+      # The workdir's value of each scalar field, so that the message says which --config.model.X=V
+      # resumes it (a preset whose default changed, e.g. mini's prev_action on 2026-12-24).
+      vals = [f"{k}={json.dumps(old.get(k))} there, {json.dumps(new.get(k))} here" for k in top
+              if isinstance(old, dict) and not isinstance(old.get(k), (dict, list))
+              and not isinstance(new.get(k), (dict, list))]
+      out.append(f"incompatible model config (fields differ: {top}{'; ' + ', '.join(vals) if vals else ''})")
     elif name == "dataset.json":
       out.append(f"the dataset (meta/dataset.json fingerprint {old.get('fingerprint')} with {old.get('episodes')} "
                  f"episodes; this data {new.get('fingerprint')} with {new.get('episodes')})")
     else:
       out.append(f"meta/{name} (at {', '.join(keys[:4])}{' ...' if len(keys) > 4 else ''})")
   return out
-
-
-def check_compatible(workdir: str, model_config: dict, action_tokenizer: Optional[dict] = None) -> None:
-  """Fails when an existing workdir was written for another model shape.
-
-  Resuming would otherwise fail deep inside orbax (or, worse, restore params
-  into a different network); nothing in the workdir is touched.
-  """
-  if not os.path.exists(meta_path(workdir, "model_config.json")):
-    return
-  old = read_meta(workdir, "model_config.json")
-  new = json.loads(json.dumps(model_config, default=_json_default))
-  if old != new:
-    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-    raise CheckpointError(
-        f"workdir {workdir!r} holds checkpoints of an incompatible model config (fields differ: {diff}); "
-        "use a new --workdir or the original config")
-  if action_tokenizer is not None and os.path.exists(meta_path(workdir, "action_tokenizer.json")):
-    if read_meta(workdir, "action_tokenizer.json").get("num_bins") != action_tokenizer.get("num_bins"):
-      raise CheckpointError(f"workdir {workdir!r} was trained with a different number of action bins")
 
 
 class Checkpointer:

@@ -37,3 +37,15 @@ def test_close_waits_for_the_start_up_clean_up_of_temporary_paths(tmp_path):
   ck.close()
   assert getattr(ck.manager, "_cleanup_tmp_directory_future", None) is None
   assert not (tmp_path / "checkpoints" / "5.orbax-checkpoint-tmp-0").exists()
+
+
+def test_a_model_config_difference_names_the_workdirs_values(tmp_path):
+  """A preset whose default changed (mini's prev_action, 2026-12-24) refuses an earlier workdir: the phrase
+  names the field and both values, so the user knows which --config.model.X=V resumes it."""
+  from ddvla_jax import checkpoints
+  old = {"hidden": 128, "prev_action": False, "vision": {"patch": 16}}
+  checkpoints.write_meta_dir(str(tmp_path), {"model_config.json": old})
+  assert checkpoints.identity_diff(str(tmp_path), {"model_config.json": old}) == []
+  (d,) = checkpoints.identity_diff(str(tmp_path), {"model_config.json": dict(old, prev_action=True,
+                                                                             vision={"patch": 8})})
+  assert d == "incompatible model config (fields differ: ['prev_action', 'vision']; prev_action=false there, true here)", d

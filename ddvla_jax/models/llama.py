@@ -211,7 +211,7 @@ class LlamaConfig:
     d["param_dtype"] = _dtype_name(self.param_dtype)
     d["dtype"] = _dtype_name(self.dtype)
     # Omitted when unset, so configs saved before rope scaling existed still
-    # compare equal on resume (checkpoints.check_compatible).
+    # compare equal on resume (checkpoints.identity_diff).
     if self.rope_scaling is None:
       del d["rope_scaling"]
     return d
