@@ -299,5 +299,5 @@ def test_partial_results_count_per_task_and_bound_the_rate(tmp_path):
                         {"task_id": 2, "name": "c", "episodes": 3, "done": 1, "successes": 1}]
   with pytest.raises(EvalError, match="lack keys"):  # never mistaken for a results file
     results_lib.validate(p)
-  assert ev_mjx.partial_path(str(tmp_path / "r.json")) == str(tmp_path / "r.partial.json")
-  assert ev_mjx.partial_path(str(tmp_path / "eval" / "results.json")).endswith("eval/results.partial.json")
+  assert ev_mjx.partial_results_path(str(tmp_path / "r.json")) == str(tmp_path / "r.partial.json")
+  assert ev_mjx.partial_results_path(str(tmp_path / "eval" / "results.json")).endswith("eval/results.partial.json")

@@ -293,7 +293,7 @@ def _write_figure(env, policy, tids, iids, instructions, token_freq, out_dir, se
                                 titles=obs["instruction"])
 
 
-def partial_path(results_path: str) -> str:
+def partial_results_path(results_path: str) -> str:
   """Where the eval writing `results_path` (DIR/NAME.json) keeps its progress: DIR/NAME.partial.json."""
   return results_path[:-len(".json")] + ".partial.json" if results_path.endswith(".json") else results_path + ".partial"
 
@@ -338,7 +338,7 @@ def run(argv: Sequence[str]) -> Dict[str, Any]:
                                 replan=eval_flags.REPLAN.value, max_steps=eval_flags.MAX_STEPS.value, out_dir=out_dir,
                                 video=eval_flags.VIDEO.value, videos_per_task=eval_flags.VIDEOS_PER_TASK.value,
                                 figure=_FIGURE.value, token_freq=freq, decode_stats=_DECODE_STATS.value,
-                                on_results=keep, partial_path=partial_path(path))
+                                on_results=keep, partial_path=partial_results_path(path))
   if len(suites) > 1:
     summary = {"suites": results, "success_rate": float(np.mean([r["success_rate"] for r in results.values()]))}
     path = results_lib.write_results(os.path.join(out_root, f"all_step{policy.step}.json"), summary)
