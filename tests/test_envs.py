@@ -204,6 +204,26 @@ def test_init_layout_is_where_the_env_puts_every_body(suite, perturbation, seed)
     suite_lib.init_layout(suite, 10, 0)
 
 
+def test_others_moved_counts_objects_the_task_does_not_name(goal):
+  """A wrong pick: the target bowl left where it stood but another free object carried away. Moving the
+  task's own object or its reference (the plate), or nudging another one by less than MOVED_M, does not
+  count."""
+  env = goal
+  t = env.task_id("put_bowl_on_plate")
+  free = [b.name for b in env.spec.bodies if b.kind == "free"]
+  other = next(n for n in free if n not in ("bowl", "plate"))
+  x0 = np.zeros((5, env.mj_model.nbody, 3))
+  x1 = x0.copy()
+  x1[1, env.body_id(other)] += [0.1, 0.0, 0.0]                               # carried 10 cm
+  x1[2, env.body_id(other)] += [0.0, 0.0, 0.015]                             # nudged, less than MOVED_M
+  x1[3, env.body_id("bowl")] += [0.0, 0.2, 0.0]                              # the target itself
+  x1[4, env.body_id("plate")] += [0.05, 0.0, 0.0]                            # the reference
+  assert env.others_moved([t] * 5, x0, x1).tolist() == [False, True, False, False, False]
+  fixed = next(b.name for b in env.spec.bodies if b.kind == "fixed")         # fixed bodies never count
+  x1[0, env.body_id(fixed)] += [0.1, 0.0, 0.0]
+  assert not env.others_moved([t], x0[:1], x1[:1])[0]
+
+
 def test_failure_modes_name_the_first_unmet_clause(goal):
   """Host-side, from first and last body positions: the bowl left where it stood is "untouched", moved
   but not on the plate "moved_off_target", placed inside the clause's box "succeeded"; a drawer short of

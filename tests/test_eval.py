@@ -48,7 +48,11 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
     moved = t["failure_modes"]["moved_off_target"]
     assert (t["miss_cm_quartiles"] is None) == (moved == 0), t
     assert moved == 0 or 0 < t["miss_cm_quartiles"][0] <= t["miss_cm_quartiles"][2], t
-  assert "\nfailed: untouched " in p.stdout, p.stdout[-800:]  # the printed table's last line
+    # Of each mode's failures, those that also moved an object the task does not name.
+    assert set(t["others_moved"]) == set(t["failure_modes"]), t
+    assert all(0 <= t["others_moved"][m] <= t["failure_modes"][m] for m in t["others_moved"]), t
+  assert "\nfailed: untouched " in p.stdout, p.stdout[-800:]  # the printed table's failure lines
+  assert "\n  of which another object moved: untouched " in p.stdout, p.stdout[-800:]
   assert r1["decoder"]["steps"] == 12 and r1["decoder"]["remask"] is True
   for key in ("seeds", "device", "date", "wall_time_s", "compile_time_s", "success_rate"):
     assert key in r1

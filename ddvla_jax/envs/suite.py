@@ -193,6 +193,16 @@ class Env:
       decided |= new
     return mode, miss
 
+  def others_moved(self, task_ids, init_xpos, xpos) -> np.ndarray:
+    """Whether a free object that the task's success clauses do not name moved (>= MOVED_M in x, y or
+    z) between the first and last states (host numpy): task_ids [B], init_xpos / xpos [B, nbody, 3] ->
+    [B] bool. On a failed episode it tells a wrong pick (the other black bowl carried, the target
+    left "untouched") from a policy that never grasped anything."""
+    t = np.asarray(task_ids, np.int64).reshape(-1)
+    x0, x1 = np.asarray(init_xpos, np.float64), np.asarray(xpos, np.float64)
+    moved = np.any(np.abs(x1 - x0) >= MOVED_M, -1)                                    # [B, nbody]
+    return np.any(moved & self._unnamed_free[t], -1)
+
   def position_clause(self, task_id: int, xpos=None):
     """(object body, reference body, lo [3], hi [3]) of the task's first relative-position success
     clause unmet in the body positions xpos [nbody, 3] (the clause `failure_modes` names a
@@ -257,6 +267,15 @@ class Env:
         else:
           raise ValueError(f"unknown clause {clause}")
     self._succ = tuple(jnp.asarray(x) for x in (kind, a, b, lo, hi))
+    # others_moved: per task, the free bodies its relative-position clauses name neither as object nor
+    # as reference ([T, nbody] bool; parked bodies of other tasks included: they stand still)
+    unnamed = np.zeros((T, self.mj_model.nbody), bool)
+    unnamed[:, [self._bid[b.name] for b in self.spec.bodies if b.kind == "free"]] = True
+    for t, clauses in enumerate(cl):
+      for clause in clauses:
+        if clause[0] == "rel":
+          unnamed[t, [self._bid[clause[1]], self._bid[clause[2]]]] = False
+    self._unnamed_free = unnamed
 
   def _appearance(self):
     """Renderer material overrides of the vision perturbation: per-geom specular / checker size."""

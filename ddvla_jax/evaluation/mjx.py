@@ -198,22 +198,27 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   from ddvla_jax.envs.suite import FAILURE_MODES, failure_names
   x0, x1, q1 = jax.device_get((out["init_xpos"], out["state"].data.xpos, out["state"].data.qpos))
   modes, miss = env.failure_modes(tids, x0, x1, q1)                                   # [N] ids, [N] m
+  others = env.others_moved(tids, x0, x1)                                              # [N] bool
   tasks = []
   for t in task_list:
     sel = tids == t
-    lost = modes[sel & ~success]
+    lost, lost_others = modes[sel & ~success], others[sel & ~success]
     off = miss[sel & ~success & (modes == FAILURE_MODES.index("moved_off_target"))]
     # success_by_init: per init state (ids 0..n-1), to check that success does not hinge on the index;
     # failure_modes: how the failed episodes ended (Env.failure_modes: the first success clause unmet),
     # failure_by_init: each episode's mode (its FAILURE_MODES name), for splits by init;
     # miss_cm_quartiles: how far the moved-off-target objects ended from their target box (a drop on the
-    # way lands far, a placement just off the plate lands close)
+    # way lands far, a placement just off the plate lands close);
+    # others_moved: per failure mode, the failed episodes that moved an object the task does not name
+    # (an "untouched" target with the other bowl carried is a wrong pick, not a missed grasp)
     tasks.append(results_lib.task_row(t, env.task_names[t], instructions[int(np.argmax(sel))], success[sel],
                                       success_by_init=success[sel].astype(int).tolist(),
                                       decode_failures=int(failures[sel].sum()),
                                       failure_modes={m: int((lost == k).sum()) for k, m in enumerate(FAILURE_MODES)
                                                      if k > 0 or (lost == 0).any()},
                                       failure_by_init=failure_names(modes[sel], success[sel]),
+                                      others_moved={m: int(((lost == k) & lost_others).sum())
+                                                    for k, m in enumerate(FAILURE_MODES) if k > 0},
                                       miss_cm_quartiles=(np.percentile(100 * off, [25, 50, 75]).round(2).tolist()
                                                          if off.size else None)))
   result = {"benchmark": "mjx", "suite": suite, "perturbation": perturbation, "tasks": tasks,

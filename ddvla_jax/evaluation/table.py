@@ -12,6 +12,7 @@ def format_table(result: Dict[str, Any]) -> str:
        0    1/2     pick up the black bowl ...
      all    25.0%  (4 episodes, 3.1 s)
     failed: untouched 2, moved off target 1, joint short 0   (MJX results: `failure_modes` per task)
+      of which another object moved: untouched 1, moved off target 0, joint short 0   (`others_moved`)
   """
   head = f"suite {result['suite']}" + (f" / {result['perturbation']}" if result.get("perturbation") else "")
   head += f"  step {result['checkpoint_step']}" + ("  EMA params" if result.get("weights") == "ema" else "")
@@ -29,6 +30,10 @@ def format_table(result: Dict[str, Any]) -> str:
       for m, n in t["failure_modes"].items():
         total[m] = total.get(m, 0) + n
     lines.append("failed: " + ", ".join(f"{m.replace('_', ' ')} {n}" for m, n in total.items()))
+    if all("others_moved" in t for t in result["tasks"]):  # of those, an object the task does not name moved
+      other = {m: sum(t["others_moved"].get(m, 0) for t in result["tasks"]) for m in total}
+      lines.append("  of which another object moved: " + ", ".join(f"{m.replace('_', ' ')} {n}"
+                                                                  for m, n in other.items()))
   return "\n".join(lines)
 
 
