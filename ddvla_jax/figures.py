@@ -15,15 +15,30 @@ import numpy as np
 DIM_NAMES = ("x", "y", "z", "rx", "ry", "rz", "grip")
 
 
-def save(fig, path: str, dpi: int = 110, tight: bool = True) -> str:
+def save(fig, path: str, dpi: int = 110, tight: bool = True, palette: bool = True) -> str:
   """Writes a matplotlib figure to `path` (its folder made if missing) and closes it: the one way
-  the project's figures reach disk. Returns path."""
-  import matplotlib.pyplot as plt
+  the project's figures reach disk. Returns path.
+
+  palette: a .png is stored with a 256-colour palette (median cut; a plot's flat colours and lines
+  come through within a few levels of the full render) at about a third of the bytes: the figures are
+  committed by the hundred and travel with every GPU call's copy of the tree (docs/gpu_recipe.md).
+  False keeps the full RGBA render (camera frames, where a palette would band)."""
+  import io
   import os
+
+  import matplotlib.pyplot as plt
   if tight:
     fig.tight_layout()
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  fig.savefig(path, dpi=dpi)
+  if palette and path.lower().endswith(".png"):
+    from PIL import Image
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    buf.seek(0)
+    with Image.open(buf) as im:
+      im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+  else:
+    fig.savefig(path, dpi=dpi)
   plt.close(fig)
   return path
 

@@ -325,10 +325,8 @@ def figure(diag: Dict[str, Any], trace, tids, iids, init_xpos, env, path: str, p
     ax.legend(fontsize=6, loc="upper right")
   axes[0][0].set_ylabel("object z above start (cm)\ndashed: grip command x5 (+ closed)", fontsize=8)
   fig.suptitle(title or "moved-off-target episodes by loss mode (dotted: the object left the hand)", fontsize=9)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
-  return path
+  from ddvla_jax import figures
+  return figures.save(fig, path)
 
 
 def report(diag: Dict[str, Any]) -> str:
