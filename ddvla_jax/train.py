@@ -101,12 +101,23 @@ def _demo_noise(cfg) -> tuple[float, int]:
     raise TrainingError(str(e)) from e
 
 
-def _mjx_demo_dir(cfg, demo_seed: int) -> str:
+def _mjx_demo_dir(cfg, demo_seed: int, suite: Optional[str] = None) -> str:
+  """The demo cache of `suite` (default: the config's whole data.suite spec) under data.cache_dir."""
   root = cfg.data.cache_dir or os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")),
                                             "ddvla_jax", "mjx_demos")
   noise, burst = _demo_noise(cfg)
-  return os.path.join(root, f"{cfg.data.suite.replace(',', '_')}_ep{cfg.data.episodes_per_task}_px{cfg.data.render_size}"
+  suite = cfg.data.suite if suite is None else suite
+  return os.path.join(root, f"{suite.replace(',', '_')}_ep{cfg.data.episodes_per_task}_px{cfg.data.render_size}"
                             f"_s{demo_seed}" + (f"_an{noise:g}" if noise else "") + (f"_b{burst}" if noise and burst else ""))
+
+
+def _demo_cache_dirs(cfg, demo_seed: int) -> list:
+  """Where the config's MJX demos are cached: one `_npz` folder per suite of data.suite for in-memory
+  runs, in the spec's order, else the one RLDS dataset folder of the whole spec."""
+  if cfg.data.get("in_memory", False):
+    from ddvla_jax.envs import generate
+    return [_mjx_demo_dir(cfg, demo_seed, name) + "_npz" for name in generate.suite_names(cfg.data.suite)]
+  return [_mjx_demo_dir(cfg, demo_seed)]
 
 
 def resolve_data(cfg):
@@ -134,15 +145,19 @@ def resolve_data(cfg):
   if noise and burst and not cfg.data.get("in_memory", False):
     raise TrainingError("data.noise_burst needs data.in_memory=True: the loss masks labels past a push by the "
                         "demos' per-step noise flags, which the RLDS layout has no field for")
-  gen = lambda: generate.generate_episodes(cfg.data.suite, cfg.data.episodes_per_task, demo_seed,
-                                           cfg.data.render_size, progress=jax.process_index() == 0,
-                                           action_noise=noise, noise_burst=burst)
+  gen = lambda suite=cfg.data.suite: generate.generate_episodes(
+      suite, cfg.data.episodes_per_task, demo_seed, cfg.data.render_size, progress=jax.process_index() == 0,
+      action_noise=noise, noise_burst=burst)
   out = _mjx_demo_dir(cfg, demo_seed)
   if cfg.data.get("in_memory", False):
     # Raw arrays on disk (no TFDS needed), so a resume reads the demos its first start made.
     if jax.process_count() > 1:
       return gen()  # each host makes its own (check_hosts_agree refuses copies that differ); no cache
-    return generate.cached_episodes(out + "_npz", gen)
+    # One cache per suite, concatenated in the spec's order (the list `gen()` makes: each suite's demos
+    # come from its own env and seeds): a joint run's 2000 demos take longer than one 10-minute GPU
+    # job, and a job cut mid-way keeps the suites it finished for the next one on the same machine.
+    return [ep for name, cache in zip(generate.suite_names(cfg.data.suite), _demo_cache_dirs(cfg, demo_seed))
+            for ep in generate.cached_episodes(cache, lambda name=name: gen(name))]
   done = os.path.join(out, "COMPLETE")
   # A complete cache is never written again: no lock to read it (it may be on a read-only volume).
   if jax.process_index() == 0 and not os.path.exists(done):
@@ -490,7 +505,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
       hint = ""
       if cfg.data.source == "mjx" and any(d.startswith("the dataset") for d in diffs):
         hint = (f" (MJX demos made again on a GPU differ from the first set: keep "
-                f"{_mjx_demo_dir(cfg, _demo_seed(cfg))}[_npz] between the runs)")
+                f"{', '.join(_demo_cache_dirs(cfg, _demo_seed(cfg)))} between the runs)")
       raise checkpoints.CheckpointError(
           f"workdir {workdir!r} belongs to another run: {'; '.join(diffs)} differ from this run's; nothing was "
           "changed. Resume it with its original data and config, or start a new run with another --workdir" + hint)
@@ -670,9 +685,8 @@ def _start_early_build(cfg, workdir: str, mesh, opt_cfg, objective):
       or codec_for_objective(cfg.objective.objective) == "fast"
       or os.path.isdir(os.path.join(workdir, checkpoints.META_DIR))):
     return None
-  out = _mjx_demo_dir(cfg, _demo_seed(cfg))
   # Both demo caches (RLDS, and the in-memory runs' npz) are trusted only with their COMPLETE marker.
-  if os.path.exists(os.path.join(out + "_npz" if cfg.data.get("in_memory", False) else out, "COMPLETE")):
+  if all(os.path.exists(os.path.join(d, "COMPLETE")) for d in _demo_cache_dirs(cfg, _demo_seed(cfg))):
     return None  # cached demos: nothing to overlap
   from ddvla_jax import train_startup
   from ddvla_jax.envs import generate, tasks

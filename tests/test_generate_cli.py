@@ -80,6 +80,42 @@ def test_in_memory_demos_are_generated_once_and_reused(tmp_path, monkeypatch):
   assert len(calls) == 2
 
 
+def test_a_joint_runs_demos_are_cached_per_suite(tmp_path, monkeypatch):
+  """data.suite=all: each suite's demos get their own cache, concatenated in the spec's order, so a job
+  cut after some suites keeps them and the next job makes only the rest."""
+  sys.path.insert(0, str(REPO))
+  from configs import mjx
+  from ddvla_jax import train as train_lib
+  from ddvla_jax.envs import generate
+  calls = []
+  fake = _fake_episodes(calls)
+
+  cut = {"long"}
+
+  def cut_at_long(suite, *a, **k):  # the first job's limit strikes while the long suite is made
+    if suite in cut:
+      cut.discard(suite)
+      raise KeyboardInterrupt("the job's time limit")
+    return [dict(ep, language_instruction=f"{suite} {ep['language_instruction']}") for ep in fake(suite, *a, **k)]
+  monkeypatch.setattr(generate, "generate_episodes", cut_at_long)
+  cfg = mjx.get_config("tiny")
+  cfg.data.suite, cfg.data.in_memory, cfg.data.cache_dir = "all", True, str(tmp_path / "demos")
+  with pytest.raises(KeyboardInterrupt):
+    train_lib.resolve_data(cfg)
+  assert calls == ["spatial", "object", "goal"]
+  eps = train_lib.resolve_data(cfg)                                  # the next job: only long is made
+  assert calls == ["spatial", "object", "goal", "long"]
+  assert [e["language_instruction"].split()[0] for e in eps] == [s for s in generate.suite_names("all")
+                                                                 for _ in range(2)]
+  again = train_lib.resolve_data(cfg)
+  assert len(calls) == 4 and all(np.array_equal(a["image"], b["image"]) for a, b in zip(eps, again))
+  px = cfg.data.render_size
+  assert sorted(p.name for p in (tmp_path / "demos").iterdir() if p.is_dir()) == sorted(
+      f"{s}_ep2_px{px}_s1_npz" for s in generate.suite_names("all"))
+  assert train_lib._demo_cache_dirs(cfg, 1) == [str(tmp_path / "demos" / f"{s}_ep2_px{px}_s1_npz")
+                                                for s in generate.suite_names("all")]
+
+
 def test_noisy_demos_are_asked_for_and_cached_apart_from_the_clean_ones(tmp_path, monkeypatch):
   """data.action_noise reaches the generator, and its demos get their own cache: a run with
   DART demos must never read (or be read as) the clean set of the same suite and seed."""
