@@ -38,6 +38,12 @@ cmd="python3 -m ddvla_jax.train ${args[*]} ${TRAIN_ARGS:-}"
 echo "$cmd" > "$OUT/command.txt"
 echo "python3 -m ddvla_jax.eval --workdir=$WD --suite=$SUITE --out=$OUT/eval_$SUITE ${EVAL_ARGS:-}" >> "$OUT/command.txt"
 t0=$(date +%s)
+# The machine's load through the run, a line "epoch 1-min-load" a minute (timing.json summarises it per
+# phase): whether anything else shared the cores is part of a wall time.
+if [ -r /proc/loadavg ]; then
+  ( while :; do echo "$(date +%s) $(cut -d' ' -f1 /proc/loadavg)"; sleep 60; done ) > "$OUT/loadavg.txt" 2>/dev/null < /dev/null &
+  sampler=$!; trap 'kill $sampler 2>/dev/null || true' EXIT
+fi
 prewarm=""
 if [ "${TRAIN:-1}" != 0 ]; then
   if [ "${PREWARM_EVAL:-0}" = 1 ]; then
@@ -90,13 +96,19 @@ if [ "${DIAGNOSE:-0}" = 1 ]; then  # held-out token accuracy per task (fresh dem
 fi
 t2=$(date +%s)
 python3 - "$OUT" "$WD" "$t0" "$t1" "$t2" "$CONFIG $SUITE" <<'PY'
-import json, sys
+import json, os, sys
 import jax
 from ddvla_jax import figures
+from ddvla_jax.benchmarking import load_by_phase
 out, wd, t0, t1, t2, run = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:6]), sys.argv[6]
 rows = [json.loads(l) for l in open(f"{out}/train_metrics.jsonl")]
 dev = jax.devices()[0]  # the machine that trained (this script runs where train ran)
 figures.loss_curve(rows, f"{out}/loss_curve.png", title=f"{run}, {rows[-1]['step']} steps, " + ("cpu" if dev.platform == "cpu" else f"{dev.platform}: {dev.device_kind}"))
-json.dump({"train_wall_s": t1 - t0, "eval_wall_s": t2 - t1, "final": rows[-1]}, open(f"{out}/timing.json", "w"), indent=2)
+load = load_by_phase(f"{out}/loadavg.txt", {"train": (t0, t1), "eval": (t1, t2)})  # was the machine shared?
+json.dump({"train_wall_s": t1 - t0, "eval_wall_s": t2 - t1, "final": rows[-1], "cpu_count": os.cpu_count(),
+           "load_1min": load}, open(f"{out}/timing.json", "w"), indent=2)
 print("train wall", t1 - t0, "s; eval wall", t2 - t1, "s; final", rows[-1])
+if load:
+  print("load (1-min average; median/max per phase, %d cores): " % os.cpu_count()
+        + ", ".join(f"{k} {v['median']:.1f}/{v['max']:.1f}" for k, v in load.items()))
 PY

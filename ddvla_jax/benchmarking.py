@@ -19,6 +19,7 @@ markdown table) through `write_report`, crash-safe after every row.
                                  and/or its jitted device function, each with its floors (perf.py)
   logits_error(cfg, params, w)   action-logit error of a serving weight format (int8 / fp8 / bf16)
   smoke_compiler_options(tiny)   cheaper XLA compile for --tiny CPU runs
+  load_by_phase(path, phases)    a run's sampled 1-min load average per phase (was the machine shared?)
   markdown_table(headers, rows)  a GitHub markdown table
   write_report(report, out, md)  JSON (and markdown) writer, safe to call after every row
 """
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import json
+import os
 import statistics
 import sys
 import time
@@ -213,6 +215,30 @@ def error_text(err: BaseException, limit: int = 500) -> str:
 
 
 # ----------------------------------------------------------------------------- output
+
+def load_by_phase(path: str, phases: Dict[str, Tuple[float, float]]) -> Dict[str, Dict[str, float]]:
+  """{phase: {"median", "max", "samples"}} of the 1-min load averages sampled into `path` (lines
+  "EPOCH_S LOAD", as benchmarks/mjx_train_eval.sh writes them) between each phase's (start, end) epoch
+  seconds; phases without a sample are left out, and a missing file gives {}. Beside os.cpu_count() it
+  says whether other work shared the cores, which a wall time needs."""
+  if not os.path.exists(path):
+    return {}
+  rows = []
+  with open(path) as f:
+    for line in f:
+      parts = line.split()
+      if len(parts) == 2:
+        try:
+          rows.append((float(parts[0]), float(parts[1])))
+        except ValueError:
+          continue  # a line cut by the run's end
+  out = {}
+  for name, (lo, hi) in phases.items():
+    v = [x for t, x in rows if lo <= t <= hi]
+    if v:
+      out[name] = {"median": statistics.median(v), "max": max(v), "samples": len(v)}
+  return out
+
 
 def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
   """GitHub markdown table; floats get 2 decimals (1 if >= 100), None is '-'."""

@@ -813,3 +813,26 @@ def test_slim_wheel_drops_members_and_their_record_lines(tmp_path):
   subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-index", "--no-deps", "--target",
                   str(tmp_path / "site"), str(dst)], check=True, capture_output=True)
   assert (tmp_path / "site" / "pkg" / "core.py").exists() and not (tmp_path / "site" / "pkg" / "experimental").exists()
+
+
+def test_load_by_phase_splits_the_sampled_load_at_the_phase_bounds(tmp_path):
+  """mjx_train_eval.sh's loadavg.txt, summarised per phase for timing.json: samples on a bound count
+  in both phases, a cut last line and a phase without samples are left out, no file gives {}."""
+  p = tmp_path / "loadavg.txt"
+  p.write_text("100 1.9\n160 2.1\n220 4.0\n280 2.0\n340 0.5\n34")
+  got = bench.load_by_phase(str(p), {"train": (100, 220), "eval": (220, 340), "later": (400, 500)})
+  assert got == {"train": {"median": 2.1, "max": 4.0, "samples": 3},
+                 "eval": {"median": 2.0, "max": 4.0, "samples": 3}}
+  assert bench.load_by_phase(str(tmp_path / "none.txt"), {"train": (0, 1)}) == {}
+
+
+def test_mjx_train_eval_samples_the_load_and_stops_sampling_at_its_end(tmp_path):
+  """The script's load sampler writes "EPOCH LOAD" lines into OUT/loadavg.txt and dies with the script
+  (a sampler left behind would hold the caller's pipes open and outlive the run)."""
+  import time
+  t = time.time()
+  r, _ = _train_eval_with_train_exit(tmp_path, 0, WD=str(tmp_path / "wd"))
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert time.time() - t < 30  # subprocess.run returned: no sampler held the pipes for its 60 s sleep
+  first = (tmp_path / "out" / "loadavg.txt").read_text().splitlines()[0].split()
+  assert len(first) == 2 and abs(int(first[0]) - t) < 30 and float(first[1]) >= 0
