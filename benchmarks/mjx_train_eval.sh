@@ -72,6 +72,9 @@ fi
 t1=$(date +%s)
 # Copied before the eval: a call cut during the eval still returns the training metrics (one lost them).
 [ -f "$WD/metrics.jsonl" ] && cp "$WD/metrics.jsonl" "$OUT/train_metrics.jsonl"
+# The demos' fingerprint (episodes, steps, content hash): a rerun that logs other losses can tell
+# whether it trained on other data (demos made on another machine's CPU or GPU drift in their floats).
+[ -f "$WD/meta/dataset.json" ] && cp "$WD/meta/dataset.json" "$OUT/dataset.json"
 if [ -n "$prewarm" ]; then  # (also with EVAL=0: the cache it fills serves the next call's eval)
   touch "$trained"; wait "$prewarm" || true; rm -f "$trained"
 fi

@@ -826,13 +826,18 @@ def test_load_by_phase_splits_the_sampled_load_at_the_phase_bounds(tmp_path):
   assert bench.load_by_phase(str(tmp_path / "none.txt"), {"train": (0, 1)}) == {}
 
 
-def test_mjx_train_eval_samples_the_load_and_stops_sampling_at_its_end(tmp_path):
+def test_mjx_train_eval_samples_the_load_and_keeps_the_demos_fingerprint(tmp_path):
   """The script's load sampler writes "EPOCH LOAD" lines into OUT/loadavg.txt and dies with the script
-  (a sampler left behind would hold the caller's pipes open and outlive the run)."""
+  (a sampler left behind would hold the caller's pipes open and outlive the run); the workdir's
+  dataset.json is copied beside the training metrics."""
   import time
+  (tmp_path / "wd" / "meta").mkdir(parents=True)
+  (tmp_path / "wd" / "meta" / "dataset.json").write_text('{"fingerprint": "2f31f595cadc2073"}')
   t = time.time()
   r, _ = _train_eval_with_train_exit(tmp_path, 0, WD=str(tmp_path / "wd"))
   assert r.returncode == 0, r.stdout + r.stderr
+  # The demos' fingerprint travels with the results (a rerun that logs other losses: other data?).
+  assert json.loads((tmp_path / "out" / "dataset.json").read_text())["fingerprint"] == "2f31f595cadc2073"
   assert time.time() - t < 30  # subprocess.run returned: no sampler held the pipes for its 60 s sleep
   first = (tmp_path / "out" / "loadavg.txt").read_text().splitlines()[0].split()
   assert len(first) == 2 and abs(int(first[0]) - t) < 30 and float(first[1]) >= 0
