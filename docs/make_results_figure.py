@@ -29,7 +29,7 @@ RESULTS = os.path.join(REPO, "benchmarks", "results")
 # (label, result dirs under benchmarks/results/ whose runs differ only in the training seed; DIR:EVAL names
 # an eval folder other than eval_spatial, e.g. the EMA params' eval_spatial_ema)
 RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
-    ("mini 5k (laptop recipe)", ("mjx_spatial_mini_5k_cpu", "mjx_spatial_mini_5k_seed1_cpu", "mjx_spatial_mini_5k_seed2_cpu")),
+    ("mini 5k (recipe until 12-24)", ("mjx_spatial_mini_5k_cpu", "mjx_spatial_mini_5k_seed1_cpu", "mjx_spatial_mini_5k_seed2_cpu")),
     ("mini 10k steps", ("mjx_spatial_mini_10k_cpu", "mjx_spatial_mini_10k_seed1_cpu",
                         "mjx_spatial_mini_10k_seed2_ema_cpu:eval_spatial_params")),
     ("mini 10k + EMA 0.999 (its EMA)", ("mjx_spatial_mini_10k_seed2_ema_cpu:eval_spatial_ema",)),
@@ -47,6 +47,7 @@ RECIPES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("mini 5k + previous action (its EMA)", ("mjx_spatial_mini_prevaction_5k_seed0_cpu:eval_spatial_ema",
                                              "mjx_spatial_mini_prevaction_5k_seed1_cpu:eval_spatial_ema",
                                              "mjx_spatial_mini_prevaction_5k_seed2_cpu:eval_spatial_ema")),
+    ("mini, the README command (demos made fresh)", ("mjx_spatial_mini_cpu",)),
     ("mini d192, 3k (same wall)", ("mjx_spatial_mini_w192_3k_cpu",)),
     ("small 3k, step 3000", ("mjx_spatial_small_3k_h200", "mjx_spatial_small_3k_seed1_h100:eval_spatial_params",
                              "mjx_spatial_small_3k_seed2_h100:eval_spatial_params")),
