@@ -160,13 +160,17 @@ def resolve_data(cfg):
             for ep in generate.cached_episodes(cache, lambda name=name: gen(name))]
   done = os.path.join(out, "COMPLETE")
   # A complete cache is never written again: no lock to read it (it may be on a read-only volume).
-  if jax.process_index() == 0 and not os.path.exists(done):
+  if jax.process_index() == 0 and os.path.exists(done):
+    generate.warn_if_stale(out)
+  elif jax.process_index() == 0:
     with fileio.exclusive(out + ".lock"):  # another run making the same demos: wait, then read them
       if not os.path.exists(done):
         from ddvla_jax.data import rlds
         logging.info("generating MJX demos for suite %r into %s (once; cached)", cfg.data.suite, out)
+        info = generate.generator_info()
         rlds.write_episodes(out, gen(), name=_mjx_dataset_name(cfg), image_size=cfg.data.render_size,
                             overwrite=True)
+        generate.write_generator_info(out, info)
         with open(done, "w") as f:
           f.write("ok\n")
   if jax.process_count() > 1:

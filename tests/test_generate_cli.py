@@ -116,6 +116,47 @@ def test_a_joint_runs_demos_are_cached_per_suite(tmp_path, monkeypatch):
                                                 for s in generate.suite_names("all")]
 
 
+@pytest.mark.parametrize("in_memory", [True, False])
+def test_a_demo_cache_made_by_other_code_is_named_when_read(tmp_path, monkeypatch, capsys, in_memory):
+  """Both demo caches record the generator's digest (its modules' source, jax and mujoco versions); a
+  cache read by a tree with another digest, or one from before the record existed, gets one warning
+  that names it and says how to make the demos again. The same tree reads its own cache silently."""
+  sys.path.insert(0, str(REPO))
+  import json
+  from configs import mjx
+  from ddvla_jax import train as train_lib
+  from ddvla_jax.envs import generate
+  calls = []
+  monkeypatch.setattr(generate, "generate_episodes", _fake_episodes(calls))
+  cfg = mjx.get_config("tiny")
+  cfg.data.suite, cfg.data.in_memory, cfg.data.cache_dir = "goal", in_memory, str(tmp_path / "demos")
+  cfg.data.render_size = 4  # the stand-in's frames
+  train_lib.resolve_data(cfg)
+  cache, = [p for p in (tmp_path / "demos").iterdir() if p.is_dir()]
+  assert json.loads((cache / "generator.json").read_text()) == generate.generator_info()
+  capsys.readouterr()
+  train_lib.resolve_data(cfg)
+  assert "demo cache" not in capsys.readouterr().out and len(calls) == 1
+  made = dict(generate.generator_info(), digest="0123456789abcdef")
+  (cache / "generator.json").write_text(json.dumps(made))
+  train_lib.resolve_data(cfg)
+  out = capsys.readouterr().out
+  assert f"warning: the demo cache {cache} was made by other demo code (generator 0123456789abcdef" in out, out
+  assert f"this tree: {generate.generator_info()['digest']}" in out and "delete it to make them again" in out
+  (cache / "generator.json").unlink()
+  train_lib.resolve_data(cfg)
+  assert "made by an older tree that did not record its generator" in capsys.readouterr().out
+  assert len(calls) == 1  # warned, not made again
+
+
+def test_the_generator_digest_covers_its_modules_source(monkeypatch):
+  from ddvla_jax.envs import generate
+  a = generate.generator_info()
+  assert len(a["digest"]) == 16 and a == generate.generator_info()
+  monkeypatch.setattr(generate, "GENERATOR_MODULES", tuple(m for m in generate.GENERATOR_MODULES if m != "expert"))
+  assert generate.generator_info()["digest"] != a["digest"]
+
+
 def test_noisy_demos_are_asked_for_and_cached_apart_from_the_clean_ones(tmp_path, monkeypatch):
   """data.action_noise reaches the generator, and its demos get their own cache: a run with
   DART demos must never read (or be read as) the clean set of the same suite and seed."""

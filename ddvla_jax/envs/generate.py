@@ -9,6 +9,7 @@ memory (numpy dicts) for GPU training runs.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 import numpy as np
@@ -160,6 +161,62 @@ def generate_episodes(suite: str, episodes_per_task: int, rng_seed: int = 1, ima
                              action_noise=action_noise, noise_burst=noise_burst))
 
 
+# The modules whose code decides what a demo holds (scene, tasks, physics wrapper, renderer, expert, this
+# loop): a demo cache records their digest, and one made by other code is named when it is read.
+GENERATOR_MODULES = ("expert", "generate", "suite", "tasks", "scene", "robot", "render", "raycast", "_mjx")
+GENERATOR_FILE = "generator.json"
+
+
+def generator_info() -> dict:
+  """{"digest": 16 hex digits over the GENERATOR_MODULES' source and the jax / mujoco versions, ...}:
+  what made a demo cache. Two trees with the same digest make the same demos on the same machine; a
+  different one may not (a changed program or library version moves the physics' float rounding, and
+  contact-rich trajectories amplify it)."""
+  import hashlib
+
+  import jax
+  import mujoco
+  h = hashlib.sha256()
+  here = os.path.dirname(os.path.abspath(__file__))
+  for name in GENERATOR_MODULES:
+    with open(os.path.join(here, name + ".py"), "rb") as f:
+      h.update(name.encode() + b"\0" + f.read() + b"\0")
+  h.update(f"jax {jax.__version__} mujoco {mujoco.__version__}".encode())
+  return {"digest": h.hexdigest()[:16], "jax": jax.__version__, "mujoco": mujoco.__version__}
+
+
+def write_generator_info(cache_dir: str, info: dict | None = None) -> None:
+  """Records `info` (default `generator_info()`) in a demo cache, before its COMPLETE marker."""
+  fileio.atomic_write(os.path.join(cache_dir, GENERATOR_FILE), json.dumps(info or generator_info(), indent=1) + "\n")
+
+
+def stale_cache_warning(cache_dir: str) -> str | None:
+  """A one-line warning when a complete demo cache was made by other generator code or library versions
+  than this tree's (or before caches recorded it), else None. A warning, not a refusal: the demos are
+  valid episodes, and a resumed run's dataset fingerprint check already refuses other data."""
+  try:
+    with open(os.path.join(cache_dir, GENERATOR_FILE)) as f:
+      made = json.load(f)
+  except (OSError, ValueError):
+    made = None
+  now = generator_info()
+  if made is not None and made.get("digest") == now["digest"]:
+    return None
+  what = ("by an older tree that did not record its generator" if made is None else
+          f"by other demo code (generator {made.get('digest')}, jax {made.get('jax')}, mujoco {made.get('mujoco')}; "
+          f"this tree: {now['digest']}, jax {now['jax']}, mujoco {now['mujoco']})")
+  return (f"the demo cache {cache_dir} was made {what}: it may hold other demos than this tree makes; "
+          "delete it to make them again")
+
+
+def warn_if_stale(cache_dir: str) -> None:
+  msg = stale_cache_warning(cache_dir)
+  if msg:
+    import logging
+    logging.warning(msg)
+    print(f"warning: {msg}", flush=True)
+
+
 def cached_episodes(cache_dir: str, make) -> list:
   """`make()`'s episodes (as `generate_episodes` returns them), made once and kept in `cache_dir`
   as one uncompressed `.npz` per episode (about 100 KB per step at 128 px, two views).
@@ -173,6 +230,7 @@ def cached_episodes(cache_dir: str, make) -> list:
   read-only volume, where no lock file can be made).
   """
   if os.path.exists(os.path.join(cache_dir, "COMPLETE")):
+    warn_if_stale(cache_dir)
     return _read_cache(cache_dir)
   with fileio.exclusive(cache_dir.rstrip("/") + ".lock"):
     return _cached_episodes(cache_dir, make)
@@ -193,6 +251,7 @@ def _cached_episodes(cache_dir: str, make) -> list:
   done = os.path.join(cache_dir, "COMPLETE")
   if os.path.exists(done):  # another run made it while this one waited for the lock
     return _read_cache(cache_dir)
+  info = generator_info()  # of the code that makes them (read before: a long make may outlive an edit)
   episodes = make()
   os.makedirs(cache_dir, exist_ok=True)
   for name in os.listdir(cache_dir):  # leftovers of a cut write
@@ -202,6 +261,7 @@ def _cached_episodes(cache_dir: str, make) -> list:
     tmp = os.path.join(cache_dir, f"episode_{i:06d}.tmp.npz")
     np.savez(tmp, **{k: np.asarray(v) for k, v in ep.items()})
     os.replace(tmp, os.path.join(cache_dir, f"episode_{i:06d}.npz"))
+  write_generator_info(cache_dir, info)
   with open(done, "w") as f:
     f.write(f"{len(episodes)}\n")
   return episodes
