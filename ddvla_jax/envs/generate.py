@@ -212,8 +212,6 @@ def stale_cache_warning(cache_dir: str) -> str | None:
 def warn_if_stale(cache_dir: str) -> None:
   msg = stale_cache_warning(cache_dir)
   if msg:
-    import logging
-    logging.warning(msg)
     print(f"warning: {msg}", flush=True)
 
 

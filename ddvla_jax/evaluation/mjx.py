@@ -179,6 +179,7 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
     return {"suite": suite, "compile_time_s": compile_s, "compile_cache_hit": cache_hit}
   t0 = time.perf_counter()
   from tqdm import tqdm
+  # The run's metadata: the partial file's while the rollout runs, then the results' own keys.
   meta = {"benchmark": "mjx", "suite": suite, "perturbation": perturbation, "checkpoint_step": policy.step,
           "weights": policy.weights, "decoder": decoder_info(policy), "seeds": {"rng": seed},
           "device": device_name(), "date": datetime.date.today().isoformat()}
@@ -221,14 +222,12 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                                                     for k, m in enumerate(FAILURE_MODES) if k > 0},
                                       miss_cm_quartiles=(np.percentile(100 * off, [25, 50, 75]).round(2).tolist()
                                                          if off.size else None)))
-  result = {"benchmark": "mjx", "suite": suite, "perturbation": perturbation, "tasks": tasks,
-            "success_rate": float(success.mean()), "episodes": int(len(success)),
+  result = {**meta, "tasks": tasks, "success_rate": float(success.mean()), "episodes": int(len(success)),
             # chunks the codec could not decode (FAST; executed as its fallback): always 0 for the other heads
             "decode_failures": int(failures.sum()),
-            "seeds": {"rng": seed, "init_ids": list(range(episodes_per_task))}, "decoder": decoder_info(policy),
-            "checkpoint_step": policy.step, "weights": policy.weights,
-            "params_digest": checkpoints.params_digest(policy.params), "device": device_name(), "num_devices": n_dev, "wall_time_s": wall,
-            "compile_time_s": compile_s, "compile_cache_hit": cache_hit, "date": datetime.date.today().isoformat(),
+            "seeds": {**meta["seeds"], "init_ids": list(range(episodes_per_task))},
+            "params_digest": checkpoints.params_digest(policy.params), "num_devices": n_dev, "wall_time_s": wall,
+            "compile_time_s": compile_s, "compile_cache_hit": cache_hit,
             "xla_deterministic_ops": eval_flags.deterministic_ops()}
   if decode_stats:
     result["decode_stats"] = _decode_stats(env, policy, tids, iids, instructions, seed)
