@@ -146,6 +146,9 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.data.augment = True
   c.data.crop_scale = 0.9
   c.data.num_workers = 4
+  # The action tokenizer's per-dim bounds (data/stats.py ACTION_BOUNDS): "quantile" (q01 / q99, OpenVLA's)
+  # or "range" (min / max; for scripted demos, whose rare saturated commands q99 clips)
+  c.data.action_bounds = "quantile"
 
   c.mesh = ml_collections.ConfigDict()
   c.mesh.data = -1

@@ -86,8 +86,33 @@ def heldout_accuracy(policy, episodes: Sequence[Dict[str, Any]], stride: int = 1
 
   names = np.asarray(instructions)
   per = {str(i): summary(names == i) for i in sorted(set(instructions))}
-  return {"overall": summary(np.ones(n, bool)), "per_instruction": per, "stride": stride,
-          "horizon": h, "episodes": len(episodes), "checkpoint_step": policy.step}
+  for instr, row in per.items():
+    row["clipped"] = label_clipping(tok, [ep for ep in episodes if ep["language_instruction"] == instr])
+  return {"overall": {**summary(np.ones(n, bool)), "clipped": label_clipping(tok, episodes)}, "per_instruction": per,
+          "stride": stride, "horizon": h, "episodes": len(episodes), "checkpoint_step": policy.step}
+
+
+def label_clipping(tok, episodes: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+  """What the tokenizer's bounds (`tok.low` / `tok.high` [D]) clip of the episodes' expert actions, every step:
+  per dim the fraction of steps outside and the fraction of the summed |action| lost (`data.stats.
+  clipped_by_bounds`). A command the bounds cut (the stove knob's saturated turn beyond q99) is learned,
+  and executed, smaller than the demos executed it."""
+  from ddvla_jax.data.stats import clipped_by_bounds
+  acts = np.concatenate([np.asarray(ep["action"], np.float64) for ep in episodes])
+  return clipped_by_bounds(acts, np.asarray(tok.low), np.asarray(tok.high))
+
+
+def clipping_warnings(result: Dict[str, Any], threshold: float = 0.05) -> List[str]:
+  """One line per (instruction, dim) whose expert actions lose more than `threshold` of their magnitude to
+  the tokenizer's bounds (`heldout_accuracy`'s "clipped")."""
+  out = []
+  for instr, row in result["per_instruction"].items():
+    for d, lost in enumerate(row["clipped"]["magnitude"]):
+      if lost > threshold:
+        out.append(f"warning: the action bounds clip {100 * lost:.0f}% of dim {d}'s magnitude on {instr!r} "
+                   f"({100 * row['clipped']['steps'][d]:.1f}% of its steps); train with "
+                   "--config.data.action_bounds=range to keep it")
+  return out
 
 
 def main(argv=None) -> int:
@@ -121,6 +146,8 @@ def main(argv=None) -> int:
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   with open(out, "w") as f:
     json.dump(result, f, indent=2)
+  for line in clipping_warnings(result):
+    print(line)
   o = result["overall"]
   print(f"held-out token accuracy {100 * o['token_accuracy']:.1f}% (first action {100 * o['first_action_token_accuracy']:.1f}%, "
         f"{o['rows']} windows of {len(episodes)} demos); per dim {o['token_accuracy_per_dim']} -> {out}")

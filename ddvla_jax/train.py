@@ -39,6 +39,7 @@ import ml_collections
 import numpy as np
 
 from ddvla_jax import checkpoints, compile_cache, decoding, fileio, sharding, text, train_step as ts
+from ddvla_jax.data import stats as data_stats
 from ddvla_jax.data.spec import ACTION_DIM, STATE_DIM
 from ddvla_jax.models import vit as vit_lib
 from ddvla_jax.models import vla as vla_lib
@@ -364,6 +365,9 @@ def _check_config(cfg) -> None:
   for section in ("model", "objective", "decode", "optim", "data", "mesh", "train"):
     if section not in cfg:
       raise TrainingError(f"config lacks the {section!r} section (see configs/base.py)")
+  bounds = cfg.data.get("action_bounds", "quantile")
+  if bounds not in data_stats.ACTION_BOUNDS:
+    raise TrainingError(f"data.action_bounds={bounds!r} is not one of {', '.join(data_stats.ACTION_BOUNDS)}")
   if cfg.train.batch_size % jax.process_count():
     raise TrainingError(f"train.batch_size={cfg.train.batch_size} is not divisible by the "
                         f"{jax.process_count()} processes")
@@ -483,7 +487,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
       image_size=base_cfg.image_size or None, filter_noops=cfg.data.filter_noops, seed=cfg.seed,
       num_workers=cfg.data.num_workers, prev_action=_prev_action(cfg.model))
   stats = iterator.stats
-  bins = ActionTokenizer.from_stats(stats["action"]["q01"], stats["action"]["q99"],
+  bins = ActionTokenizer.from_stats(*data_stats.action_bounds(stats, cfg.data.get("action_bounds", "quantile")),
                                     binary_dims=stats["action"].get("gripper_dims", (6,)))
   fresh_tok = _build_text_tokenizer(cfg, iterator.instructions)
   resuming = os.path.isdir(os.path.join(workdir, checkpoints.META_DIR))

@@ -200,3 +200,49 @@ def test_blind_replay_runs_the_mean_trajectory_and_applies_the_transform():
   assert r["success"] >= 0.6
   still = visibility.blind_replay("spatial", inits=1, transform=lambda a: a.at[:, :6].set(0.0))
   assert still["success"] == 0.0
+
+
+def test_label_clipping_names_a_saturated_command_the_quantile_bounds_cut():
+  """The stove knob's case: 5 steps of 1000 at yaw 1.0, the rest within +-0.2. q01 / q99 bounds cut the
+  turn to ~0.2 (its labels say a fifth of what the demo did); min / max bounds keep it to a bin."""
+  from ddvla_jax.data import stats as stats_lib
+  from ddvla_jax.tokenizer import ActionTokenizer
+  rng = np.random.default_rng(0)
+  acts = rng.uniform(-0.2, 0.2, (1000, 7)).astype(np.float32)
+  acts[:, 6] = np.sign(acts[:, 6])
+  acts[500:505, 5] = 1.0
+  eps = [{"action": acts[:500], "language_instruction": "push"},
+         {"action": acts[500:], "language_instruction": "turn on the stove"}]
+  stats = {"action": {"q01": np.quantile(acts, 0.01, 0).tolist(), "q99": np.quantile(acts, 0.99, 0).tolist(),
+                      "min": acts.min(0).tolist(), "max": acts.max(0).tolist()}}
+  res = {}
+  for mode in ("quantile", "range"):
+    tok = ActionTokenizer.from_stats(*stats_lib.action_bounds(stats, mode))
+    back = np.asarray(tok.decode(tok.encode(acts[500:505])))[:, 5]
+    res[mode] = {"back": back, "result": {"per_instruction": {
+        e["language_instruction"]: {"clipped": diagnose.label_clipping(tok, [e])} for e in eps}}}
+  assert np.all(res["quantile"]["back"] < 0.25) and np.allclose(res["range"]["back"], 1.0, atol=1.3 / 255)
+  stove = res["quantile"]["result"]["per_instruction"]["turn on the stove"]["clipped"]
+  assert stove["steps"][5] >= 5 / 500 and stove["magnitude"][5] > 0.05  # (and ~2% of the uniform steps, by a hair)
+  warn = diagnose.clipping_warnings(res["quantile"]["result"])
+  assert any("dim 5" in w and "'turn on the stove'" in w and "action_bounds=range" in w for w in warn), warn
+  assert not any("'push'" in w and "dim 5" in w for w in warn)
+  assert diagnose.clipping_warnings(res["range"]["result"]) == []
+  with pytest.raises(ValueError, match="unknown action bounds 'median'"):
+    stats_lib.action_bounds(stats, "median")
+
+
+@pytest.mark.slow
+def test_the_stove_knobs_labels_replayed_fail_with_quantile_bounds_and_succeed_with_range():
+  """Init 0 of goal's "turn on the stove": the demo's own actions replayed open loop turn the knob on; the same
+  actions through a q01 / q99 tokenizer (the turn's yaw 1.0 cut to ~0.22) leave it short; through a
+  min / max tokenizer they turn it on again. The closed-loop expert hides the cut (it turns for longer)."""
+  from ddvla_jax.evaluation import visibility
+  q = visibility.quantized("goal", inits=1, bounds="quantile")
+  r = visibility.quantized("goal", inits=1, bounds="range")
+  stove = 9  # ddvla_jax.envs.tasks: goal task 9, turn_on_stove
+  assert q["per_task"][stove][3] == 1.0 and r["per_task"][stove][3] == 1.0    # unquantized replay: on
+  assert q["per_task"][stove][2] == 0.0 and r["per_task"][stove][2] == 1.0    # labels: short / on
+  assert q["bounds"][1][5] < 0.3 and r["bounds"][1][5] == pytest.approx(1.0)
+  with pytest.raises(ValueError, match="unknown action bounds"):
+    visibility.quantized("goal", inits=1, bounds="q95")

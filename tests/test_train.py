@@ -37,6 +37,10 @@ def test_cli_trains_checkpoints_and_loss_goes_down(tiny_run, tmp_path, tiny_args
   p = run_module(TRAIN, *tiny_args(wd, tiny_run["data"], *tiny_run["flags"], "--config.model.horizon=4"),
                  env=jax_cache_env, check=False)
   assert p.returncode == 2 and "incompatible model config" in p.stderr and "horizon" in p.stderr
+  # Other action bounds are another tokenizer (data.action_bounds reaches it): refused the same way.
+  p = run_module(TRAIN, *tiny_args(wd, tiny_run["data"], *tiny_run["flags"], "--config.data.action_bounds=range"),
+                 env=jax_cache_env, check=False)
+  assert p.returncode == 2 and "meta/action_tokenizer.json" in p.stderr, p.stderr[-1500:]
   assert {n: os.stat(wd / "checkpoints" / n).st_mtime_ns for n in os.listdir(wd / "checkpoints")} == stamp
 
 
@@ -100,7 +104,8 @@ def test_bad_inputs_fail_fast_with_named_problem(tmp_path, tiny_dataset, tiny_ar
   cases = {"nope": (tiny_args(tmp_path / "a", tmp_path / "nope"), None),
            "empty": (tiny_args(tmp_path / "b", empty), None),
            "bogus_key": (tiny_args(tmp_path / "c", tiny_dataset, "--config.model.bogus_key=1"), None),
-           "objective='bert'": (tiny_args(tmp_path / "d", tiny_dataset, "--config.objective.objective=bert"), 2)}
+           "objective='bert'": (tiny_args(tmp_path / "d", tiny_dataset, "--config.objective.objective=bert"), 2),
+           "action_bounds='median'": (tiny_args(tmp_path / "e", tiny_dataset, "--config.data.action_bounds=median"), 2)}
   env = dict(os.environ, JAX_PLATFORMS="cpu", **jax_cache_env)
   env.pop("XLA_FLAGS", None)
   # All at once: each mostly pays for imports.

@@ -32,6 +32,36 @@ STATE_GRIPPER_DIMS = (6, 7)
 _FIELDS = ("mean", "std", "min", "max", "q01", "q99")
 
 
+# Which of the stats bound each action dim for the tokenizer (values outside are clipped):
+#   "quantile": q01 / q99, OpenVLA's choice, robust to outliers in teleoperated data;
+#   "range":    min / max. Scripted demos have no outliers, and a short saturated command (the stove knob's
+#               turn: 5 of ~27 steps at yaw 1.0, 0.2% of a goal dataset's steps) lies beyond q99 and would be
+#               learned at a fifth of its size (docs/mjx_envs.md, "What the action bounds clip").
+ACTION_BOUNDS = {"quantile": ("q01", "q99"), "range": ("min", "max")}
+
+
+def action_bounds(stats: dict, mode: str = "quantile"):
+  """`(low [D], high [D])` float64 arrays bounding each action dim for the tokenizer, from
+  `stats["action"]` by `mode` (a key of `ACTION_BOUNDS`)."""
+  if mode not in ACTION_BOUNDS:
+    raise ValueError(f"unknown action bounds {mode!r}; use one of {', '.join(ACTION_BOUNDS)}")
+  lo, hi = ACTION_BOUNDS[mode]
+  return np.asarray(stats["action"][lo], np.float64), np.asarray(stats["action"][hi], np.float64)
+
+
+def clipped_by_bounds(actions: np.ndarray, low, high) -> dict:
+  """What bounds `low` / `high` `[D]` clip of `actions [N, D]`: per dim the fraction of steps outside
+  them ("steps") and the fraction of the summed |action| lost to the clipping ("magnitude")."""
+  a = np.asarray(actions, np.float64)
+  if a.ndim != 2 or a.shape[1] != len(low):
+    raise ValueError(f"actions must be [N, {len(low)}]; got shape {a.shape}")
+  c = np.clip(a, low, high)
+  total = np.abs(a).sum(0)
+  lost = np.abs(a - c).sum(0)
+  return {"steps": ((a < low) | (a > high)).mean(0).tolist(),
+          "magnitude": np.where(total > 0, lost / np.maximum(total, 1e-12), 0.0).tolist()}
+
+
 def noop_keep_mask(actions: np.ndarray, threshold: float = 1e-4) -> np.ndarray:
   """`actions: [T, 7]` -> keep `[T] bool`, False at OpenVLA "no-op" steps.
 

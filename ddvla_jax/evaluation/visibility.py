@@ -150,48 +150,64 @@ def measure(suite: str, body: str, sizes: Sequence[int], shift: float = 0.01,
   return out
 
 
+def _replay(env, traj, inits: int, transform=None) -> np.ndarray:
+  """Replays recorded actions `traj["actions"] [S, B, 7]` (B = tasks x inits, task-major; `traj["done"] [S, B]`
+  marks the padding after each episode, where the arm holds still with its last gripper command) open loop
+  from init states 0..inits-1 of `env`'s tables, `transform` ([B, 7] -> [B, 7]) applied to each step's
+  actions. Returns success [T, inits] bool."""
+  import jax.numpy as jnp
+  T = env.num_tasks
+  task_ids, _ = _grid(T, inits)
+  actions = np.array(traj["actions"])                         # a copy: edited below
+  done = traj["done"]
+  last = np.maximum((~done).sum(0) - 1, 0)                     # [B] the episode's last step
+  hold = np.zeros_like(actions[0])
+  hold[:, 6] = actions[last, np.arange(len(last)), 6]          # still, the last gripper command kept
+  actions = np.where(done[..., None], hold[None], actions)
+  state = env.reset(None, *_grid(T, inits))
+  for k in range(int(np.max(env.max_steps(task_ids)))):
+    a = jnp.asarray(actions[k] if k < len(actions) else hold)
+    state = env.step(state, a if transform is None else transform(a))
+    if bool(np.all(np.asarray(state.done))):
+      break
+  return np.asarray(state.success).reshape(T, inits)
+
+
 def blind_replay(suite: str, inits: int = 50, seed: int = 0, transform=None) -> Dict:
   """Per task: successes of the mean layout's expert actions replayed open loop on init states
   0..inits-1 of the `seed` tables (`transform`: [B, 7] -> [B, 7] applied to each step's actions,
   e.g. the tokenizer's round trip). Returns {"suite", "inits_per_task", "seed", "tasks": [{"task_id",
   "name", "success", "success_by_init" [inits] bool}], "success"}."""
-  import jax.numpy as jnp
   from ddvla_jax.envs.suite import make_env
   env = make_env(suite, image_size=1, render=False, seed=seed)
   _, traj = _expert_record(suite, inits, seed, True)
-  T = env.num_tasks
-  task_ids, init_ids = _grid(T, inits)
-  actions = np.array(traj["actions"])                         # [S, B, 7], a copy: edited below
-  done = traj["done"]                                          # [S, B]: padding after the episode
-  last = np.maximum((~done).sum(0) - 1, 0)                     # [B] the episode's last step
-  hold = np.zeros_like(actions[0])
-  hold[:, 6] = actions[last, np.arange(len(last)), 6]          # still, the last gripper command kept
-  actions = np.where(done[..., None], hold[None], actions)
-  state = env.reset(None, task_ids, init_ids)
-  limit = int(np.max(env.max_steps(task_ids)))
-  for k in range(limit):
-    a = jnp.asarray(actions[k] if k < len(actions) else hold)
-    state = env.step(state, a if transform is None else transform(a))
-    if bool(np.all(np.asarray(state.done))):
-      break
-  ok = np.asarray(state.success).reshape(T, inits)
+  ok = _replay(env, traj, inits, transform)
   return {"suite": suite, "inits_per_task": inits, "seed": seed, "success": float(ok.mean()),
           "tasks": [{"task_id": t, "name": env.task_names[t], "success": float(ok[t].mean()),
-                     "success_by_init": ok[t].tolist()} for t in range(T)]}
+                     "success_by_init": ok[t].tolist()} for t in range(env.num_tasks)]}
 
 
-def quantized(suite: str, inits: int = 50, seed: int = 0, num_bins: int = 256) -> Dict:
-  """What the action tokens alone cost: success of the scripted expert, closed loop, when every
-  action it sends goes through the action tokenizer first (bins fitted, as in training, at the
-  q01 / q99 of the expert's own actions: values outside are clipped), and of the blind replay
-  with its actions so quantized. Returns {"closed_loop": success, "blind": success,
-  "per_task": [[closed, blind] per task], "num_bins", "bounds": [low, high]}."""
+def quantized(suite: str, inits: int = 50, seed: int = 0, num_bins: int = 256, bounds: str = "quantile") -> Dict:
+  """What the action tokens alone cost, with the tokenizer's bins fitted as in training on the expert's own
+  actions (`bounds`: data.stats.ACTION_BOUNDS, q01 / q99 or min / max; values outside are clipped):
+  - "closed_loop": the scripted expert, closed loop, every action it sends through the tokenizer first
+    (it corrects what the bins lose, so it hides a clipped command by sending it for longer);
+  - "blind": the blind replay with its actions so quantized;
+  - "labels": each episode's own recorded actions replayed open loop on its own init state through the
+    tokenizer, i.e. what a policy that reproduced its training labels exactly would win; "labels_raw" the
+    same replay unquantized (its ceiling: below 100% where replaying open loop alone diverges).
+  Returns those rates, "per_task": [[closed, blind, labels, labels_raw] per task], "num_bins", "bounds_mode",
+  "bounds": [low, high]."""
+  from ddvla_jax.data.stats import ACTION_BOUNDS
   from ddvla_jax.envs.expert import Expert
   from ddvla_jax.tokenizer import ActionTokenizer
+  if bounds not in ACTION_BOUNDS:
+    raise ValueError(f"unknown action bounds {bounds!r}; use one of {', '.join(ACTION_BOUNDS)}")
   env, traj = _expert_record(suite, inits, seed, False)
   T = env.num_tasks
   task_ids, init_ids = _grid(T, inits)
-  tok = ActionTokenizer.fit(traj["actions"][~traj["done"]], num_bins=num_bins)
+  tok = ActionTokenizer.fit(traj["actions"][~traj["done"]], num_bins=num_bins,
+                            quantiles=(0.01, 0.99) if bounds == "quantile" else (0.0, 1.0))
   roundtrip = lambda a: tok.decode(tok.encode(a))
   expert = Expert(env)
   state = env.reset(None, task_ids, init_ids)
@@ -203,8 +219,12 @@ def quantized(suite: str, inits: int = 50, seed: int = 0, num_bins: int = 256) -
       break
   closed = np.asarray(state.success).reshape(T, inits).mean(1)
   blind = blind_replay(suite, inits, seed, transform=roundtrip)
-  return {"num_bins": num_bins, "closed_loop": float(closed.mean()), "blind": blind["success"],
-          "per_task": [[float(c), t["success"]] for c, t in zip(closed, blind["tasks"])],
+  labels = _replay(env, traj, inits, roundtrip).mean(1)
+  raw = _replay(env, traj, inits).mean(1)
+  return {"num_bins": num_bins, "bounds_mode": bounds, "closed_loop": float(closed.mean()), "blind": blind["success"],
+          "labels": float(labels.mean()), "labels_raw": float(raw.mean()),
+          "per_task": [[float(c), t["success"], float(q), float(r)]
+                       for c, t, q, r in zip(closed, blind["tasks"], labels, raw)],
           "bounds": [np.asarray(tok.low).tolist(), np.asarray(tok.high).tolist()]}
 
 
@@ -295,8 +315,13 @@ def report(res: Dict) -> str:
               f"on the {c['cells_blind_fail']} it loses\n")
   q = res.get("quantized")
   if q:
-    table += (f"\nThrough the action tokenizer ({q['num_bins']} bins at the expert's q01 / q99): expert closed loop "
-              f"{q['closed_loop']:.1%}, blind replay {q['blind']:.1%}\n")
+    at = {"quantile": "q01 / q99", "range": "min / max"}[q.get("bounds_mode", "quantile")]
+    table += (f"\nThrough the action tokenizer ({q['num_bins']} bins at the expert's {at}): expert closed loop "
+              f"{q['closed_loop']:.1%}, blind replay {q['blind']:.1%}")
+    if "labels" in q:
+      table += (f", each demo's own labels replayed open loop {q['labels']:.1%} (unquantized "
+                f"{q['labels_raw']:.1%})")
+    table += "\n"
   return table
 
 
@@ -315,6 +340,8 @@ def main(argv=None) -> int:
                   help="a visibility.json written before: reuse its measurements (seconds instead of minutes "
                        "of physics) and only compare the --results against it")
   ap.add_argument("--title", default="", help="the figure's title (name the runs and the card)")
+  ap.add_argument("--bounds", default="quantile", choices=("quantile", "range"),
+                  help="the tokenizer bounds of the quantized replays (train's data.action_bounds)")
   a = ap.parse_args(argv)
   try:
     sizes = [int(s) for s in a.sizes.split(",") if s]
@@ -340,7 +367,7 @@ def main(argv=None) -> int:
   else:
     res = measure(a.suite, a.body, sizes, a.shift, a.inits)
     res["blind"] = blind_replay(a.suite, a.inits)
-    res["quantized"] = quantized(a.suite, a.inits)
+    res["quantized"] = quantized(a.suite, a.inits, bounds=a.bounds)
   res.pop("against_blind", None)
   if runs:
     try:
