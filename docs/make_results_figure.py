@@ -1,6 +1,7 @@
 """Writes docs/images/spatial_success.png: every committed MJX spatial-suite run, from its results.json.
 
   python docs/make_results_figure.py            # -> docs/images/spatial_success.png + docs/spatial_per_task.md
+                                                #    + docs/images/suites_success.png (SUITES: the four suites)
 
 One row per recipe (the runs of `RECIPES`, which differ only in their training seed): a dot per
 run, and for two or more seeds their mean with a bar of +- one population std
@@ -98,7 +99,25 @@ def summarize(recipes=RECIPES, root: str = RESULTS) -> List[Dict]:
   return rows
 
 
-def figure(rows: List[Dict], path: str) -> None:
+# The four suites (issue 12's targets: every suite >= 80%, their mean >= 90%): per suite, the `small` recipe
+# and its variants on the GPU beside the laptop's `mini` (DIR:EVAL as in RECIPES).
+SUITES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
+    ("spatial: small 3k", RECIPES[[r[0] for r in RECIPES].index("small 3k, step 3000")][1]),
+    ("spatial: small 3k + previous action", RECIPES[[r[0] for r in RECIPES].index("small 3k + previous action")][1]),
+    ("spatial: mini 5k + previous action (EMA)", RECIPES[[r[0] for r in RECIPES].index("mini 5k + previous action (its EMA)")][1]),
+    ("object: small 3k", ("mjx_object_small_3k_seeds01_h200/seed0:eval_object_params",
+                          "mjx_object_small_3k_seeds01_h200/seed1:eval_object_params")),
+    ("goal: small 3k", ("mjx_goal_small_3k_seed0_h200:eval_goal_params", "mjx_goal_small_3k_seed1_h200:eval_goal_params")),
+    ("goal: small 3k + previous action", ("mjx_goal_small_prevaction_3k_seed0_h100:eval_goal_params",)),
+    ("goal: mini 5k + previous action (EMA)", ("mjx_goal_mini_prevaction_5k_cpu:eval_goal",)),
+    ("long: small 3k", ("mjx_long_small_3k_seed0_h100:eval_long_params",)),
+)
+
+
+def figure(rows: List[Dict], path: str, xlabel: str = "MJX spatial success, % (10 tasks x 50 seed-0 inits, T = 12)",
+           title: str = "Every committed MJX spatial run (blue: 2-core CPU, green: GPU, card named per row)",
+           task_xlabel: str = "task id (4, 9: the wooden-cabinet tasks)", targets=((70, "laptop target 70%"),
+                                                                              (90, "GPU target 90%"))) -> None:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -113,16 +132,15 @@ def figure(rows: List[Dict], path: str) -> None:
       ax.errorbar(100 * s["mean"], y, xerr=100 * s["std"], fmt="|", color="k", ms=14, capsize=4, zorder=4)
     ax.text(102, y, f"{table.format_mean_spread(s)}  (n={s['n']}, {s['episodes']} ep. each; {', '.join(row['cards'])})",
             va="center", fontsize=8)
-  ax.axvline(70, color="tab:blue", ls="--", lw=1)
-  ax.axvline(90, color="tab:green", ls="--", lw=1)
+  for (x, label), color, ha, dx in zip(targets, ("tab:blue", "tab:green"), ("right", "left"), (-1, 1)):
+    ax.axvline(x, color=color, ls="--", lw=1)
+    ax.text(x + dx, ys[0] + 0.7, label, color=color, fontsize=8, ha=ha)
   ax.axvline(100, color="0.6", lw=0.8)
-  ax.text(69, ys[0] + 0.7, "laptop target 70%", color="tab:blue", fontsize=8, ha="right")
-  ax.text(91, ys[0] + 0.7, "GPU target 90%", color="tab:green", fontsize=8, ha="left")
   ax.set_yticks(ys, [r["label"] for r in rows], fontsize=9)
   ax.set_xlim(0, 160)  # right of 100: each row's mean +- std, seeds, episodes, card
   ax.set_xticks(range(0, 101, 20))
   ax.set_ylim(ys[-1] - 0.7, ys[0] + 1.2)
-  ax.set_xlabel("MJX spatial success, % (10 tasks x 50 seed-0 inits, T = 12)")
+  ax.set_xlabel(xlabel)
   ax.grid(axis="x", alpha=0.3)
   grid = np.stack([r["per_task"] for r in rows])
   # The heatmap's rows sit at the left panel's y values and share its limits, so each row lines up
@@ -132,11 +150,11 @@ def figure(rows: List[Dict], path: str) -> None:
   ax2.set_ylim(ax.get_ylim())
   ax2.set_yticks([])  # the same rows, in the same order, as the left panel
   ax2.set_xticks(np.arange(grid.shape[1]))
-  ax2.set_xlabel("task id (4, 9: the wooden-cabinet tasks)")
+  ax2.set_xlabel(task_xlabel)
   for (i, j), v in np.ndenumerate(grid):
     ax2.text(j, ys[i], f"{100 * v:.0f}", ha="center", va="center", fontsize=7, color="w" if v < 0.6 else "k")
   fig.colorbar(im, ax=ax2, label="success %, mean over the recipe's runs")
-  fig.suptitle("Every committed MJX spatial run (blue: 2-core CPU, green: GPU, card named per row)", fontsize=10)
+  fig.suptitle(title, fontsize=10)
   figures.save(fig, path)
 
 
@@ -161,7 +179,13 @@ def main(argv=None) -> None:
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--out", default=os.path.join(REPO, "docs", "images", "spatial_success.png"))
   p.add_argument("--md", default=os.path.join(REPO, "docs", "spatial_per_task.md"))
+  p.add_argument("--suites_out", default=os.path.join(REPO, "docs", "images", "suites_success.png"))
   args = p.parse_args(argv)
+  figure(summarize(SUITES), args.suites_out, xlabel="MJX success, % (per suite: 10 tasks x 50 seed-0 inits, T = 12)",
+         title="Where the policies stand on the four MJX suites (blue: 2-core CPU, green: GPU, card named per row; "
+               "expert 100% on every task)", task_xlabel="task id of the row's suite (docs/mjx_envs.md)",
+         targets=((80, "every suite >= 80%"), (90, "mean >= 90%")))
+  print(f"wrote {args.suites_out}")
   rows = summarize()
   figure(rows, args.out)
   with open(args.md, "w") as f:

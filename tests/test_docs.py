@@ -128,6 +128,14 @@ def test_the_results_figure_is_built_from_the_committed_results_files(tmp_path):
   ten = next(r for r in rows if r["label"] == "mini 10k steps")
   assert ten["rates"] == [308 / 500, 254 / 500, 313 / 500]  # 58.3% ± 5.3 in README.md and docs/laptop.md
   # The per-task table: a row per recipe, its cells the per-task means of its runs, and the experts' 100.
+  # The four suites' rows read each suite's own results (DIR:EVAL), with the README's numbers.
+  suites = {r["label"]: r for r in mod.summarize(mod.SUITES)}
+  assert len(suites) == len(mod.SUITES)
+  for label, dirs in mod.SUITES:
+    assert {r["suite"] for r in mod.load(dirs)} == {label.split(":")[0]}, label
+  assert suites["long: small 3k"]["rates"] == [145 / 500]  # 29.0% in README.md
+  assert abs(suites["goal: small 3k"]["summary"]["mean"] - (215 + 251) / 1000) < 1e-9  # 46.6%
+  assert abs(suites["object: small 3k"]["summary"]["mean"] - (45 + 57) / 1000) < 1e-9  # 10.2%
   md = mod.per_task_table(rows).splitlines()
   assert len(md) == 2 + len(rows) + 1 and md[-1].startswith("| scripted experts |")
   cells = [c.strip() for c in md[2].strip("|").split("|")]
