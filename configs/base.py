@@ -147,7 +147,8 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   c.data.crop_scale = 0.9
   c.data.num_workers = 4
   # The action tokenizer's per-dim bounds (data/stats.py ACTION_BOUNDS): "quantile" (q01 / q99, OpenVLA's)
-  # or "range" (min / max; for scripted demos, whose rare saturated commands q99 clips)
+  # or "range" (min / max: keeps the rare saturated commands of scripted demos that q99 clips; on `mini` goal
+  # it lost 5.8 points, the knob task unchanged: benchmarks/results/mjx_goal_mini_range_5k_cpu/)
   c.data.action_bounds = "quantile"
 
   c.mesh = ml_collections.ConfigDict()

@@ -36,7 +36,8 @@ _FIELDS = ("mean", "std", "min", "max", "q01", "q99")
 #   "quantile": q01 / q99, OpenVLA's choice, robust to outliers in teleoperated data;
 #   "range":    min / max. Scripted demos have no outliers, and a short saturated command (the stove knob's
 #               turn: 5 of ~27 steps at yaw 1.0, 0.2% of a goal dataset's steps) lies beyond q99 and would be
-#               learned at a fifth of its size (docs/mjx_envs.md, "What the action bounds clip").
+#               learned at a fifth of its size (docs/mjx_envs.md, "What the action bounds clip"). Measured
+#               on `mini` goal: the policy fails the knob as often with "range", and loses 5.8 points overall.
 ACTION_BOUNDS = {"quantile": ("q01", "q99"), "range": ("min", "max")}
 
 
