@@ -251,6 +251,13 @@ def test_failure_modes_name_the_first_unmet_clause(goal):
   j = a[drawer_task, 0]
   q1[4, j] = lo[drawer_task, 0, 0] + 0.01                                     # pulled past its threshold
   assert M[env.failure_modes(tids, x0, x1, q1)[0][4]] == "succeeded"
+  # How far the drawer got, over its threshold: past it (1.x) here, short of it (0.5) below; NaN without one.
+  frac = env.joint_fraction(tids, q1)
+  assert frac[4] == pytest.approx((lo[drawer_task, 0, 0] + 0.01) / lo[drawer_task, 0, 0]) and frac[4] > 1
+  assert np.all(np.isnan(frac[:4]))
+  q_half = q1.copy()
+  q_half[4, j] = 0.5 * lo[drawer_task, 0, 0]
+  assert env.joint_fraction(tids, q_half)[4] == pytest.approx(0.5)
   x1[3, bowl, 2] += 0.2                                                        # 0.2 m above the box's centre
   modes, miss = env.failure_modes(tids, x0, x1, q1)
   assert M[modes[3]] == "moved_off_target"

@@ -48,6 +48,8 @@ def test_eval_from_workdir_alone_is_valid(workdir, tmp_path, env_vars):
     moved = t["failure_modes"]["moved_off_target"]
     assert (t["miss_cm_quartiles"] is None) == (moved == 0), t
     assert moved == 0 or 0 < t["miss_cm_quartiles"][0] <= t["miss_cm_quartiles"][2], t
+    short = t["failure_modes"]["joint_short"]  # spatial tasks have no joint clause: never short, no quartiles
+    assert short == 0 and t["joint_short_quartiles"] is None, t
     # Of each mode's failures, those that also moved an object the task does not name.
     assert set(t["others_moved"]) == set(t["failure_modes"]), t
     assert all(0 <= t["others_moved"][m] <= t["failure_modes"][m] for m in t["others_moved"]), t

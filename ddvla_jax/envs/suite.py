@@ -193,6 +193,26 @@ class Env:
       decided |= new
     return mode, miss
 
+  def joint_fraction(self, task_ids, qpos) -> np.ndarray:
+    """How far the deciding joint clause got (host numpy): task_ids [B], qpos [B, nq] -> [B] float, the
+    joint's final value over its success threshold for the first joint clause (in the task's order) that
+    does not hold, else the task's first joint clause; NaN for tasks without one. Below 1 is "joint_short":
+    0.9 is a knob turned to 90% of its threshold (a near miss), ~0 one never turned."""
+    kind, a, _, lo, _ = (np.asarray(x) for x in self._succ)
+    t = np.asarray(task_ids, np.int64).reshape(-1)
+    q = np.asarray(qpos, np.float64)
+    n = np.arange(t.shape[0])
+    frac = np.full(t.shape, np.nan)
+    first = np.full(t.shape, np.nan)
+    for c in range(kind.shape[1]):
+      joint = kind[t, c] == 1
+      ja = np.where(joint, a[t, c], 0)
+      thr = lo[t, c, 0]
+      f = np.where(joint, q[n, ja] / np.where(thr != 0, thr, 1.0), np.nan)
+      first = np.where(np.isnan(first) & joint, f, first)
+      frac = np.where(np.isnan(frac) & joint & (q[n, ja] <= thr), f, frac)
+    return np.where(np.isnan(frac), first, frac)
+
   def others_moved(self, task_ids, init_xpos, xpos) -> np.ndarray:
     """Whether a free object that the task's success clauses do not name moved (>= MOVED_M in x, y or
     z) between the first and last states (host numpy): task_ids [B], init_xpos / xpos [B, nbody, 3] ->

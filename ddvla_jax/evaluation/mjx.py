@@ -200,16 +200,20 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
   x0, x1, q1 = jax.device_get((out["init_xpos"], out["state"].data.xpos, out["state"].data.qpos))
   modes, miss = env.failure_modes(tids, x0, x1, q1)                                   # [N] ids, [N] m
   others = env.others_moved(tids, x0, x1)                                              # [N] bool
+  joint = env.joint_fraction(tids, q1)                                                 # [N] of the threshold
   tasks = []
   for t in task_list:
     sel = tids == t
     lost, lost_others = modes[sel & ~success], others[sel & ~success]
     off = miss[sel & ~success & (modes == FAILURE_MODES.index("moved_off_target"))]
+    short = joint[sel & ~success & (modes == FAILURE_MODES.index("joint_short"))]
     # success_by_init: per init state (ids 0..n-1), to check that success does not hinge on the index;
     # failure_modes: how the failed episodes ended (Env.failure_modes: the first success clause unmet),
     # failure_by_init: each episode's mode (its FAILURE_MODES name), for splits by init;
     # miss_cm_quartiles: how far the moved-off-target objects ended from their target box (a drop on the
     # way lands far, a placement just off the plate lands close);
+    # joint_short_quartiles: how far the joint-short drawers and knobs got, % of their threshold (a near miss
+    # ends at 90%+, a knob never turned near 0);
     # others_moved: per failure mode, the failed episodes that moved an object the task does not name
     # (an "untouched" target with the other bowl carried is a wrong pick, not a missed grasp)
     tasks.append(results_lib.task_row(t, env.task_names[t], instructions[int(np.argmax(sel))], success[sel],
@@ -221,7 +225,9 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                                       others_moved={m: int(((lost == k) & lost_others).sum())
                                                     for k, m in enumerate(FAILURE_MODES) if k > 0},
                                       miss_cm_quartiles=(np.percentile(100 * off, [25, 50, 75]).round(2).tolist()
-                                                         if off.size else None)))
+                                                         if off.size else None),
+                                      joint_short_quartiles=(np.percentile(100 * short, [25, 50, 75]).round(1).tolist()
+                                                             if short.size else None)))
   result = {**meta, "tasks": tasks, "success_rate": float(success.mean()), "episodes": int(len(success)),
             # chunks the codec could not decode (FAST; executed as its fallback): always 0 for the other heads
             "decode_failures": int(failures.sum()),
