@@ -291,3 +291,20 @@ def test_turns_up_finds_descent_to_rise_steps_and_their_chunk_phase():
   assert gt.turns_up(z, start=8).tolist() == [21]       # only after the start step
   assert gt.turns_up(z, stop=21).tolist() == [8]
   assert (gt.turns_up(z) % 8).tolist() == [0, 5]
+
+
+def test_grasp_offsets_split_where_the_gripper_closed_by_outcome():
+  """Two episodes close on the knob's centre and succeed, two close 1 cm short along -x and fail, one never
+  closes: the quartiles of grip - body at the first close tell them apart."""
+  S, B, nbody, knob = 6, 5, 3, 1
+  proprio, action, xpos = np.zeros((S, B, 8)), -np.ones((S, B, 7)), np.zeros((S, B, nbody, 3))
+  xpos[:, :, knob] = [0.5, 0.1, 0.2]
+  proprio[:, :, :3] = [0.5, 0.1, 0.2]
+  proprio[:, 2:4, 0] -= 0.01                                    # the failures' grip: 1 cm short along x
+  proprio[:3, :, 0] += 0.3                                      # before the close: far away (not measured)
+  action[3:, :4, 6] = 1.0                                       # closed from step 3 on; episode 4 never
+  g = gt.grasp_offsets([True, True, False, False, False], proprio, action, xpos, knob)
+  assert g["never_closed"] == 1
+  assert g["succeeded"]["episodes"] == 2 and g["succeeded"]["x_cm"] == [0.0, 0.0, 0.0]
+  assert g["failed"]["episodes"] == 2 and g["failed"]["x_cm"] == [-1.0, -1.0, -1.0]
+  assert g["failed"]["y_cm"] == [0.0, 0.0, 0.0]

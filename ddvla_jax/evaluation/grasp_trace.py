@@ -266,6 +266,26 @@ def traced_rollout(policy, suite: str, task_ids: Optional[Sequence[int]] = None,
           "compile_time_s": compile_s, "wall_time_s": time.perf_counter() - t0}
 
 
+def grasp_offsets(success, proprio, action, xpos, body: int) -> Dict[str, Any]:
+  """Where the gripper closed relative to `body` (its index in xpos), successes against failures: the
+  grip site (proprio[..., :3]) minus the body's position at each episode's first closing command.
+  success [B] bool, proprio [S, B, 8], action [S, B, 7], xpos [S, B, nbody, 3] (the trace). Returns
+  {"succeeded" | "failed": {"episodes", "x_cm" | "y_cm" | "z_cm": quartiles}, "never_closed": int}:
+  a knob or handle grasped off its centre slips and turns less (goal's stove knob)."""
+  success = np.asarray(success, bool)
+  closes = np.asarray(action)[..., 6] > 0                    # [S, B] the commanded gripper
+  ever = closes.any(0)
+  first = np.argmax(closes, 0)                                # [B]
+  b = np.arange(success.shape[0])
+  off = 100 * (np.asarray(proprio)[first, b, :3] - np.asarray(xpos)[first, b, body])   # [B, 3] cm
+  out = {"never_closed": int((~ever).sum())}
+  for name, sel in (("succeeded", success & ever), ("failed", ~success & ever)):
+    out[name] = {"episodes": int(sel.sum()),
+                 **{f"{ax}_cm": (np.percentile(off[sel, k], [25, 50, 75]).round(2).tolist() if sel.any() else None)
+                    for k, ax in enumerate("xyz")}}
+  return out
+
+
 TRACE_KEYS = ("tids", "iids", "success", "steps", "init_xpos", "qpos", "trace")  # diagnose's arguments after env
 
 
@@ -365,6 +385,8 @@ def main(argv=None) -> int:
                  "whose outcome this rollout reproduces")
   p.add_argument("--out", required=True, help="folder for grasp_trace.json and grasp_trace.png")
   p.add_argument("--save_trace", default=None, help="also write the rollout and its trace to this .npz")
+  p.add_argument("--grasp_body", default=None, help="a body of the scene (e.g. knob): where the gripper first "
+                 "closed relative to it, successes against failures (grasp_offsets)")
   p.add_argument("--decode", action="append", default=[], help="a decoder setting FIELD=VALUE, repeatable, as "
                  "the eval's --decode (e.g. tau0=0 for argmax): trace the eval run with those settings")
   p.add_argument("--chunk", type=int, default=None, help="actions per policy call, for a --from_trace file saved "
@@ -397,6 +419,14 @@ def main(argv=None) -> int:
     else:
       policy = CheckpointPolicy(args.workdir, args.step, decode, args.weights)()
       tasks = parse_task_ids(args.tasks)  # None: all of the suite's, as the eval
+    if args.grasp_body:  # a name the scene lacks fails now, not after minutes of rollout
+      from ddvla_jax import envs
+      scene = r["env"] if args.from_trace else envs.make_env(args.suite, image_size=1, render=False)
+      try:
+        scene.body_id(args.grasp_body)
+      except KeyError:
+        where = meta.get("suite", args.suite) if args.from_trace else args.suite
+        raise ValueError(f"--grasp_body={args.grasp_body!r} is not a body of the {where} scene") from None
   except (EvalError, OSError, ValueError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -419,12 +449,22 @@ def main(argv=None) -> int:
   diag.update(meta, success_rate=float(np.mean(r["success"])),
               thresholds={k: globals()[k] for k in ("LIFT_M", "SEP_M", "RELEASE_WINDOW", "DROP_M", "SETTLE_STEPS",
                                                      "NEAR_M")})
+  if args.grasp_body:
+    body = r["env"].body_id(args.grasp_body)  # checked before the rollout
+    t = r["trace"]
+    diag["grasp_offsets"] = dict(grasp_offsets(r["success"], t["proprio"], t["action"], t["xpos"], body),
+                                 body=args.grasp_body)
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "grasp_trace.json"), "w") as f:
     json.dump(diag, f, indent=1)
   fig = figure(diag, r["trace"], r["tids"], r["iids"], r["init_xpos"], r["env"],
                os.path.join(args.out, "grasp_trace.png"))
   print(report(diag))
+  if "grasp_offsets" in diag:
+    g = diag["grasp_offsets"]
+    for name in ("succeeded", "failed"):
+      print(f"grip - {g['body']} at the first close, {name} ({g[name]['episodes']}): "
+            + ", ".join(f"{ax} {g[name][ax + '_cm']} cm" for ax in "xyz") + " (quartiles)")
   if "agreement_with_results" in diag:
     a = diag["agreement_with_results"]
     print(f"outcome as in {args.results}: {a['episodes_same']}/{a['episodes_compared']} episodes")
