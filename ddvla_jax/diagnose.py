@@ -110,8 +110,8 @@ def clipping_warnings(result: Dict[str, Any], threshold: float = 0.05) -> List[s
     for d, lost in enumerate(row["clipped"]["magnitude"]):
       if lost > threshold:
         out.append(f"warning: the action bounds clip {100 * lost:.0f}% of dim {d}'s magnitude on {instr!r} "
-                   f"({100 * row['clipped']['steps'][d]:.1f}% of its steps); train with "
-                   "--config.data.action_bounds=range to keep it")
+                   f"({100 * row['clipped']['steps'][d]:.1f}% of its steps); --config.data.action_bounds=range keeps it "
+                   "(on the goal suite's knob that did not raise success: docs/mjx_envs.md)")
   return out
 
 
