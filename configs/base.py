@@ -25,6 +25,7 @@ OBJECTIVES = ("diffusion", "ar", "parallel", "fast", "flow")  # ddvla_jax.policy
 SMOLLM2_PROMPT = "user\nWhat action should the robot take to {instruction}?<|im_end|>\n<|im_start|>assistant\n"
 
 
+_SMALL = {"model.prev_action": True, "optim.ema_decay": 0.999}
 # What each preset changes from the defaults below ("section.key": value).
 _PRESETS = {
     "tiny": {"model.horizon": 2, "data.render_size": 32, "data.num_workers": 0, "data.augment": False,
@@ -42,8 +43,12 @@ _PRESETS = {
     "mini": {"data.render_size": 64, "data.num_workers": 0, "data.augment": False, "optim.learning_rate": 3e-3,
              "optim.warmup_steps": 100, "optim.b2": 0.99, "optim.ema_decay": 0.999, "train.steps": 5000,
              "train.batch_size": 32, "train.log_every": 50, "train.save_every": 500, "model.prev_action": True},
-    "small": {},
-    "smol": {},  # the small preset's settings; its tokenizer and template are set in get_config
+    # small (GPU), since 2026-12-25: the previous action took goal from 46.6 +- 3.6% (2 seeds) to 59.0 +- 0.7
+    # (3 seeds; paired on seed 1, +8.8 points, z = 3.4) and tied on spatial (64.1 +- 5.0 vs 59.7 +- 2.6); the
+    # EMA 0.999 of those goal runs scored 62.8 +- 1.1, ahead on each seed (benchmarks/results/
+    # mjx_goal_small_prevaction_3k_seed*_h*/). Runs before that date trained without them.
+    "small": _SMALL,
+    "smol": _SMALL,  # the small preset's settings; its tokenizer and template are set in get_config
     "openvla_7b": {"model.dtype": "bfloat16", "model.remat": True, "model.freeze_vision": True,
                    "model.text_tokenizer": "",  # set to the OpenVLA checkpoint dir (its tokenizer.json)
                    "data.render_size": 224, "optim.learning_rate": 5e-5, "optim.warmup_steps": 200,

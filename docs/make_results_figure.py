@@ -108,7 +108,12 @@ SUITES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("object: small 3k", ("mjx_object_small_3k_seeds01_h200/seed0:eval_object_params",
                           "mjx_object_small_3k_seeds01_h200/seed1:eval_object_params")),
     ("goal: small 3k", ("mjx_goal_small_3k_seed0_h200:eval_goal_params", "mjx_goal_small_3k_seed1_h200:eval_goal_params")),
-    ("goal: small 3k + previous action", ("mjx_goal_small_prevaction_3k_seed0_h100:eval_goal_params",)),
+    ("goal: small 3k + previous action", ("mjx_goal_small_prevaction_3k_seed0_h100:eval_goal_params",
+                                          "mjx_goal_small_prevaction_3k_seed1_h200:eval_goal_params",
+                                          "mjx_goal_small_prevaction_3k_seed2_h200:eval_goal_params")),
+    ("goal: small 3k + previous action (EMA)", ("mjx_goal_small_prevaction_3k_seed0_h100:eval_goal_ema",
+                                                "mjx_goal_small_prevaction_3k_seed1_h200:eval_goal_ema",
+                                                "mjx_goal_small_prevaction_3k_seed2_h200:eval_goal_ema")),
     ("goal: mini 5k + previous action (EMA)", ("mjx_goal_mini_prevaction_5k_cpu:eval_goal",)),
     ("long: small 3k", ("mjx_long_small_3k_seed0_h100:eval_long_params",)),
 )
