@@ -433,3 +433,43 @@ def logits_error(cfg, params, weights: str, batch: int = 1, seed: int = 0) -> Di
                 argmax_agreement=jnp.mean(jnp.argmax(new, -1) == jnp.argmax(ref, -1)))
 
   return {k: round(float(x), 6) for k, x in both(params, served).items()}
+
+
+def decode_agreement(policy, batches: Sequence[Dict[str, Any]], weights: Sequence[str] = ("bf16", "int8", "fp8"),
+                     seed: int = 0) -> Dict[str, Dict[str, float]]:
+  """How often each serving format decodes the tokens `policy` itself decodes, on real observations.
+
+  `batches`: `Policy.infer` observation dicts; batch i is decoded with the key `seed + i` by `policy`
+  and by `policy.with_decoding(weights=fmt)` for each format of `weights` (`quantize.WEIGHT_FORMATS`), so
+  the Gumbel noise is the same and a token differs only where the format's logits flip a choice.
+  Returns per format: token_agreement (over B x L), within_one_bin (equal or the neighbouring bin: a
+  difference of one bin width in the action), first_action_agreement (the chunk's first action,
+  the one a rollout executes first), chunk_agreement (all L tokens equal), action_max_abs and
+  action_mean_abs (de-normalized actions against `policy`'s), rows. K-bin decoders only (diffusion, ar).
+  """
+  if not batches:
+    raise ValueError("decode_agreement needs at least one observation batch")
+  if policy.decoder not in ("diffusion", "ar"):
+    raise ValueError(f"decode_agreement compares K-bin tokens; the {policy.decoder!r} decoder has none")
+  d = policy.config.action_dim
+
+  def run(p):
+    acts, toks = [], []
+    for i, obs in enumerate(batches):
+      a, t, _ = p.infer(obs, jax.random.key(seed + i), return_trace=True)
+      acts.append(a)
+      toks.append(t)
+    return np.concatenate(acts), np.concatenate(toks)  # [N, H, D], [N, L]
+
+  ref_actions, ref_tokens = run(policy)
+  out = {}
+  for fmt in weights:
+    actions, tokens = run(policy.with_decoding(weights=fmt))
+    same = tokens == ref_tokens                                  # [N, L], L = H * D, action-major
+    err = np.abs(actions - ref_actions)
+    near = np.abs(tokens.astype(np.int64) - ref_tokens) <= 1    # the neighbouring bin: a step of 2 / K
+    out[fmt] = {"token_agreement": float(same.mean()), "within_one_bin": float(near.mean()),
+                "first_action_agreement": float(same[:, :d].mean()),
+                "chunk_agreement": float(same.all(-1).mean()), "action_max_abs": float(err.max()),
+                "action_mean_abs": float(err.mean()), "rows": int(len(tokens))}
+  return out

@@ -361,13 +361,19 @@ def _config_dict(cfg) -> dict:
   return json.loads(cfg.to_json_best_effort()) if hasattr(cfg, "to_json_best_effort") else cfg.to_dict()
 
 
+def _bounds_mode(cfg) -> str:
+  """`data.action_bounds` (configs from before the key: "quantile"), refused unless a data.stats.ACTION_BOUNDS key."""
+  bounds = cfg.data.get("action_bounds", "quantile")
+  if bounds not in data_stats.ACTION_BOUNDS:
+    raise TrainingError(f"data.action_bounds={bounds!r} is not one of {', '.join(data_stats.ACTION_BOUNDS)}")
+  return bounds
+
+
 def _check_config(cfg) -> None:
   for section in ("model", "objective", "decode", "optim", "data", "mesh", "train"):
     if section not in cfg:
       raise TrainingError(f"config lacks the {section!r} section (see configs/base.py)")
-  bounds = cfg.data.get("action_bounds", "quantile")
-  if bounds not in data_stats.ACTION_BOUNDS:
-    raise TrainingError(f"data.action_bounds={bounds!r} is not one of {', '.join(data_stats.ACTION_BOUNDS)}")
+  _bounds_mode(cfg)
   if cfg.train.batch_size % jax.process_count():
     raise TrainingError(f"train.batch_size={cfg.train.batch_size} is not divisible by the "
                         f"{jax.process_count()} processes")
@@ -487,7 +493,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
       image_size=base_cfg.image_size or None, filter_noops=cfg.data.filter_noops, seed=cfg.seed,
       num_workers=cfg.data.num_workers, prev_action=_prev_action(cfg.model))
   stats = iterator.stats
-  bins = ActionTokenizer.from_stats(*data_stats.action_bounds(stats, cfg.data.get("action_bounds", "quantile")),
+  bins = ActionTokenizer.from_stats(*data_stats.action_bounds(stats, _bounds_mode(cfg)),
                                     binary_dims=stats["action"].get("gripper_dims", (6,)))
   fresh_tok = _build_text_tokenizer(cfg, iterator.instructions)
   resuming = os.path.isdir(os.path.join(workdir, checkpoints.META_DIR))

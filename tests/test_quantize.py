@@ -137,6 +137,49 @@ def test_policy_switch(tiny_vla_params):
   assert decoding.DecodeConfig.from_dict(dict(section.to_dict(), weights="int8")).weights == "int8"
 
 
+def test_decode_agreement_compares_formats_on_the_same_keys():
+  """`benchmarking.decode_agreement`: the policy against itself agrees exactly (same key per batch, so the
+  comparison isolates the weights); int8 on random weights moves some tokens; the measures are consistent."""
+  cfg = _towerless(horizon=2)
+  policy = bench.latency_policy(cfg, bench.random_vla_params(cfg, 0), "dd_cache", 4)
+  batches = [bench.random_observation(cfg, 3, seed=s) for s in (1, 2)]
+  out = bench.decode_agreement(policy, batches, ("native", "int8", "fp8"))
+  assert out["native"] == {"token_agreement": 1.0, "within_one_bin": 1.0, "first_action_agreement": 1.0,
+                           "chunk_agreement": 1.0,
+                           "action_max_abs": 0.0, "action_mean_abs": 0.0, "rows": 6}
+  for fmt in ("int8", "fp8"):
+    r = out[fmt]
+    assert r["rows"] == 6 and r["chunk_agreement"] <= r["token_agreement"] <= r["within_one_bin"] <= 1.0
+    assert (r["action_max_abs"] > 0) == (r["token_agreement"] < 1)  # a token differs iff an action does
+  # A "format" that serves other weights altogether must show up as disagreement.
+  other = bench.latency_policy(cfg, bench.random_vla_params(cfg, 1), "dd_cache", 4)
+
+  class Swapped:  # `policy`, but every serving format is `other`
+    decoder, config, infer = policy.decoder, policy.config, policy.infer
+    with_decoding = staticmethod(lambda **_: other)
+
+  r = bench.decode_agreement(Swapped(), batches, ("int8",))["int8"]
+  assert r["token_agreement"] < 0.5 and r["within_one_bin"] < 0.5 and r["chunk_agreement"] == 0, r
+  assert r["action_max_abs"] > 0.1, r
+  with pytest.raises(ValueError, match="at least one"):
+    bench.decode_agreement(policy, [])
+
+
+def test_quant_agreement_cli_refuses_bad_flags(capsys):
+  import importlib.util
+  import os
+  path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "quant_agreement.py")
+  spec = importlib.util.spec_from_file_location("quant_agreement", path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  for flags, msg in ((["--weights=int4"], "--weights: ['int4']"), (["--demo_seed=1"], "not held out")):
+    with pytest.raises(SystemExit):
+      mod.parse_args(["--workdir=/nowhere", "--out=/tmp/x.json", *flags])
+    assert msg in capsys.readouterr().err
+  assert mod.main(["--workdir=/nowhere/wd", "--out=/tmp/x.json"]) == 2  # one line naming the missing workdir
+  assert "/nowhere/wd" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_quantized_decoding_matches_on_a_trained_tiny_model():
   """A towerless tiny VLA trained to memorize 8 chunks (~15 s): int8, fp8 and bf16 serving decode

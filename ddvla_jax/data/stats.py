@@ -41,13 +41,24 @@ _FIELDS = ("mean", "std", "min", "max", "q01", "q99")
 ACTION_BOUNDS = {"quantile": ("q01", "q99"), "range": ("min", "max")}
 
 
+def bounds_keys(mode: str):
+  """The (low, high) stats keys of bounds `mode` (a key of `ACTION_BOUNDS`); a one-line error for others."""
+  if mode not in ACTION_BOUNDS:
+    raise ValueError(f"unknown action bounds {mode!r}; use one of {', '.join(ACTION_BOUNDS)}")
+  return ACTION_BOUNDS[mode]
+
+
 def action_bounds(stats: dict, mode: str = "quantile"):
   """`(low [D], high [D])` float64 arrays bounding each action dim for the tokenizer, from
   `stats["action"]` by `mode` (a key of `ACTION_BOUNDS`)."""
-  if mode not in ACTION_BOUNDS:
-    raise ValueError(f"unknown action bounds {mode!r}; use one of {', '.join(ACTION_BOUNDS)}")
-  lo, hi = ACTION_BOUNDS[mode]
+  lo, hi = bounds_keys(mode)
   return np.asarray(stats["action"][lo], np.float64), np.asarray(stats["action"][hi], np.float64)
+
+
+def bounds_of_actions(actions: np.ndarray, mode: str = "quantile"):
+  """`action_bounds` of raw `actions [N, D]`: the bounds training's stats of those steps would give."""
+  a = np.asarray(actions, np.float64)
+  return action_bounds({"action": _dim_stats(a, ACTION_GRIPPER_DIMS, [True] * a.shape[-1])}, mode)
 
 
 def clipped_by_bounds(actions: np.ndarray, low, high) -> dict:

@@ -198,16 +198,14 @@ def quantized(suite: str, inits: int = 50, seed: int = 0, num_bins: int = 256, b
     same replay unquantized (its ceiling: below 100% where replaying open loop alone diverges).
   Returns those rates, "per_task": [[closed, blind, labels, labels_raw] per task], "num_bins", "bounds_mode",
   "bounds": [low, high]."""
-  from ddvla_jax.data.stats import ACTION_BOUNDS
+  from ddvla_jax.data.stats import bounds_keys, bounds_of_actions
   from ddvla_jax.envs.expert import Expert
   from ddvla_jax.tokenizer import ActionTokenizer
-  if bounds not in ACTION_BOUNDS:
-    raise ValueError(f"unknown action bounds {bounds!r}; use one of {', '.join(ACTION_BOUNDS)}")
+  bounds_keys(bounds)  # a bad mode fails before the expert's rollout
   env, traj = _expert_record(suite, inits, seed, False)
   T = env.num_tasks
   task_ids, init_ids = _grid(T, inits)
-  tok = ActionTokenizer.fit(traj["actions"][~traj["done"]], num_bins=num_bins,
-                            quantiles=(0.01, 0.99) if bounds == "quantile" else (0.0, 1.0))
+  tok = ActionTokenizer.from_stats(*bounds_of_actions(traj["actions"][~traj["done"]], bounds), num_bins=num_bins)
   roundtrip = lambda a: tok.decode(tok.encode(a))
   expert = Expert(env)
   state = env.reset(None, task_ids, init_ids)
@@ -315,7 +313,8 @@ def report(res: Dict) -> str:
               f"on the {c['cells_blind_fail']} it loses\n")
   q = res.get("quantized")
   if q:
-    at = {"quantile": "q01 / q99", "range": "min / max"}[q.get("bounds_mode", "quantile")]
+    from ddvla_jax.data.stats import bounds_keys
+    at = " / ".join(bounds_keys(q.get("bounds_mode", "quantile")))
     table += (f"\nThrough the action tokenizer ({q['num_bins']} bins at the expert's {at}): expert closed loop "
               f"{q['closed_loop']:.1%}, blind replay {q['blind']:.1%}")
     if "labels" in q:
@@ -340,7 +339,8 @@ def main(argv=None) -> int:
                   help="a visibility.json written before: reuse its measurements (seconds instead of minutes "
                        "of physics) and only compare the --results against it")
   ap.add_argument("--title", default="", help="the figure's title (name the runs and the card)")
-  ap.add_argument("--bounds", default="quantile", choices=("quantile", "range"),
+  from ddvla_jax.data.stats import ACTION_BOUNDS
+  ap.add_argument("--bounds", default="quantile", choices=tuple(ACTION_BOUNDS),
                   help="the tokenizer bounds of the quantized replays (train's data.action_bounds)")
   a = ap.parse_args(argv)
   try:
