@@ -16,9 +16,7 @@ import argparse
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from ddvla_jax import benchmarking as bench  # noqa: E402
+from ddvla_jax import benchmarking as bench
 
 
 def parse_args(argv=None):

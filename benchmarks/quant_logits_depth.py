@@ -11,12 +11,9 @@ amplify any perturbation, so the logit error grows with depth far faster than a 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from ddvla_jax import benchmarking as bench  # noqa: E402
+from ddvla_jax import benchmarking as bench
 
 # (width, layers, std): the timing runs' std 0.02 over depth at two widths, and the gain of 7B's 0.02 (1.28)
 # reproduced at d = 1024 (std 0.04).
