@@ -301,3 +301,10 @@ def test_partial_results_count_per_task_and_bound_the_rate(tmp_path):
     results_lib.validate(p)
   assert ev_mjx.partial_results_path(str(tmp_path / "r.json")) == str(tmp_path / "r.partial.json")
   assert ev_mjx.partial_results_path(str(tmp_path / "eval" / "results.json")).endswith("eval/results.partial.json")
+
+
+def test_quartiles_rounds_and_returns_none_without_values():
+  from ddvla_jax.evaluation.table import quartiles
+  assert quartiles([]) is None and quartiles(np.zeros((0, 3))) is None
+  assert quartiles([1.0, 2.0, 3.0, 4.0, 5.0]) == [2.0, 3.0, 4.0]
+  assert quartiles([0.123, 0.456, 0.789], 1) == [0.3, 0.5, 0.6]

@@ -41,6 +41,8 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
+from ddvla_jax.evaluation.table import quartiles
+
 LOSS_MODES = ("released_early", "slipped", "set_down_off_target", "never_lifted", "held_to_end")
 # Counted beside the modes (diagnose's "loss_details"), over the same episodes: slips whose object fell
 # > DROP_M (out of the air, not left at a touchdown); objects held over the box's footprint before the loss;
@@ -223,7 +225,7 @@ def diagnose(env, tids, iids, success, steps, init_xpos, qpos, trace, chunk: Opt
   summed = {m: sum(r["loss_details"][m] for r in tasks) for m in LOSS_DETAILS}
   succ = {"lifted": len(carry)}
   if carry:
-    succ.update({f"{k}_quartiles": np.percentile([c[j] for c in carry], [25, 50, 75]).tolist()
+    succ.update({f"{k}_quartiles": quartiles([c[j] for c in carry])
                  for j, k in enumerate(("carry_steps", "z_reversals"))})
   out = {"tasks": tasks, "episodes": records, "loss_modes": total, "loss_details": summed, "successes": succ}
   if chunk:
@@ -281,8 +283,7 @@ def grasp_offsets(success, proprio, action, xpos, body: int) -> Dict[str, Any]:
   out = {"never_closed": int((~ever).sum())}
   for name, sel in (("succeeded", success & ever), ("failed", ~success & ever)):
     out[name] = {"episodes": int(sel.sum()),
-                 **{f"{ax}_cm": (np.percentile(off[sel, k], [25, 50, 75]).round(2).tolist() if sel.any() else None)
-                    for k, ax in enumerate("xyz")}}
+                 **{f"{ax}_cm": quartiles(off[sel, k], 2) for k, ax in enumerate("xyz")}}
   return out
 
 

@@ -38,7 +38,7 @@ from ddvla_jax.evaluation import flags as eval_flags
 from ddvla_jax.evaluation import results as results_lib
 from ddvla_jax.evaluation.policies import CheckpointPolicy, decoder_info
 from ddvla_jax.evaluation.results import EvalError
-from ddvla_jax.evaluation.table import format_table
+from ddvla_jax.evaluation.table import format_table, quartiles
 
 _PERTURBATION = flags.DEFINE_string("perturbation", None, "OOD perturbation of the MJX suite: lang | vision | "
                                     "layout, or a '+'-join (docs/mjx_envs.md).")
@@ -224,10 +224,8 @@ def evaluate_suite(policy, suite: str, *, perturbation: Optional[str] = None,
                                       failure_by_init=failure_names(modes[sel], success[sel]),
                                       others_moved={m: int(((lost == k) & lost_others).sum())
                                                     for k, m in enumerate(FAILURE_MODES) if k > 0},
-                                      miss_cm_quartiles=(np.percentile(100 * off, [25, 50, 75]).round(2).tolist()
-                                                         if off.size else None),
-                                      joint_short_quartiles=(np.percentile(100 * short, [25, 50, 75]).round(1).tolist()
-                                                             if short.size else None)))
+                                      miss_cm_quartiles=quartiles(100 * off, 2),
+                                      joint_short_quartiles=quartiles(100 * short, 1)))
   result = {**meta, "tasks": tasks, "success_rate": float(success.mean()), "episodes": int(len(success)),
             # chunks the codec could not decode (FAST; executed as its fallback): always 0 for the other heads
             "decode_failures": int(failures.sum()),

@@ -68,6 +68,17 @@ def spread(rates) -> Dict[str, Any]:
           "min": min(rates), "max": max(rates), "n": len(rates)}
 
 
+def quartiles(values, decimals: int | None = None):
+  """[q25, median, q75] of `values` (any shape, flattened) as floats, rounded to `decimals` when given;
+  None for no values (a task without that failure mode)."""
+  import numpy as np
+  v = np.asarray(values, np.float64).reshape(-1)
+  if not v.size:
+    return None
+  q = np.percentile(v, [25, 50, 75])
+  return (q if decimals is None else q.round(decimals)).tolist()
+
+
 def format_mean_spread(summary: Dict[str, Any]) -> str:
   """'87.3 ± 2.1' (percent) from `seed_summary`; '87.3 ± n/a' for one seed.
 
