@@ -277,14 +277,15 @@ def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch
   """More demos per task than the 50 init states of a table come from the tables of shifted seeds.
   One env per (task, extra seed), each with its own expert (a new compiled rollout), cost an H100 run
   of 1500 spatial demos ~12 s per extra batch of 50 (`benchmarks/results/mjx_spatial_small_3k_ep150_seed1_h100/`):
-  now the seeds' tables are stacked in one env, whose expert runs all of a task's inits in one batch,
-  and only inits the expert failed are made up from a further seed's env, built once for the suite."""
+  now the seeds' tables are stacked in one env, whose expert runs the suite's (task, init) pairs in
+  equal batches that mix tasks, and only inits the expert failed are made up from a further seed's env,
+  built once for the suite. The demos still come task by task, in init order."""
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import generate
   from ddvla_jax.envs import suite as suite_lib
 
   class FakeEnv:
-    num_tasks, task_names = 3, ("a", "b", "c")
+    num_tasks, task_names, cameras = 3, ("a", "b", "c"), ("agentview", "wrist")
 
     def __init__(self, seed):
       self.seed = seed
@@ -295,25 +296,48 @@ def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch
   made, experts, batches = [], [], []
   monkeypatch.setattr(suite_lib, "make_env", lambda s, p, image_size, seed: made.append(seed) or FakeEnv(seed))
   monkeypatch.setattr(expert_lib, "Expert", lambda env: experts.append(env.seed) or ("expert", env.seed))
+  # 10 steps x 2 views x 8 x 8 x 3 = 3840 frame bytes an env: a budget of 160 envs cuts 360 pairs into 3 of 120.
+  monkeypatch.setitem(generate.FRAME_BUDGET, "cpu", 160 * 3840)
 
-  def episodes(env, expert, task_id, init_ids, progress=None, action_noise=0.0, noise_seed=0, noise_burst=0):
+  def episodes(env, expert, task_ids, init_ids, progress=None, action_noise=0.0, noise_seed=0, noise_burst=0):
     assert expert == ("expert", env.seed)  # each env is run with its own expert
-    batches.append((task_id, env.seed, len(init_ids)))
+    batches.append((env.seed, len(init_ids), tuple(sorted(set(task_ids.tolist())))))
     ok = np.array([not (isinstance(env.seed, tuple) and i % 7 == 0) for i in init_ids])  # stacked: 18 of 120 fail
-    return [{"task": task_id, "seed": env.seed, "init": int(i)} for i, k in zip(init_ids, ok) if k], ok
+    return [{"task": int(t), "seed": env.seed, "init": int(i)} if k else None
+            for t, i, k in zip(task_ids, init_ids, ok)], ok
 
-  monkeypatch.setattr(generate, "_episodes_for_task", episodes)
+  monkeypatch.setattr(generate, "_episodes_for_batch", episodes)
   eps = list(generate._iter_episodes("spatial", 120, 1, 8, progress=False))
   stacked, fourth = (1, 1 + 7919, 1 + 2 * 7919), 1 + 3 * 7919
   assert made == [stacked, fourth] and experts == made  # one env of three tables, one more for the failures
-  assert batches == [(t, s, n) for t in range(3) for s, n in ((stacked, 120), (fourth, 18))]
+  # 360 pairs in 3 equal batches, one task each here; each task's failures made up before the next batch.
+  assert batches == [b for t in range(3) for b in ((stacked, 120, (t,)), (fourth, 18, (t,)))]
   assert [e["task"] for e in eps] == [0] * 120 + [1] * 120 + [2] * 120
   first = eps[:120]
   assert [e["init"] for e in first[:102]] == [i for i in range(120) if i % 7]
   assert [(e["seed"], e["init"]) for e in first[102:]] == [(fourth, i) for i in range(18)]
-  # Up to 50 demos per task: one table, the env of that seed alone (as the laptop recipe always made).
-  made.clear()
-  assert len(list(generate._iter_episodes("spatial", 50, 1, 8, progress=False))) == 150 and made == [1]
+  # Up to 50 demos per task: one table, the env of that seed alone (as the laptop recipe always made);
+  # a budget of 70 envs cuts the 150 pairs into 3 batches of 50 that straddle the tasks.
+  made.clear(), batches.clear()
+  monkeypatch.setitem(generate.FRAME_BUDGET, "cpu", 70 * 3840)
+  eps = list(generate._iter_episodes("spatial", 50, 1, 8, progress=False))
+  assert made == [1] and [e["task"] for e in eps] == [0] * 50 + [1] * 50 + [2] * 50
+  assert [e["init"] for e in eps] == list(range(50)) * 3
+  assert [n for _, n, _ in batches] == [50, 50, 50]
+
+
+def test_plan_batches_cuts_the_pairs_into_equal_batches_task_major():
+  from ddvla_jax.envs.generate import plan_batches
+  plan = plan_batches(3, 5, env_bytes=10, budget=60)   # 15 pairs, at most 6 an env batch: 3 batches of 5
+  assert [len(t) for t, _, _ in plan] == [5, 5, 5] and [r for _, _, r in plan] == [5, 5, 5]
+  assert [(int(t), int(i)) for tids, iids, _ in plan for t, i in zip(tids, iids)] == [
+      (t, i) for t in range(3) for i in range(5)]
+  plan = plan_batches(2, 5, env_bytes=10, budget=40)   # 10 pairs, at most 4: 3 batches of 4, the last padded
+  assert [len(t) for t, _, _ in plan] == [4, 4, 4] and [r for _, _, r in plan] == [4, 4, 2]
+  tids, iids, _ = plan[-1]
+  assert tids.tolist() == [1, 1, 1, 1] and iids.tolist() == [3, 4, 4, 4]   # repeats of the final pair
+  assert [len(t) for t, _, _ in plan_batches(10, 50, env_bytes=1 << 40, budget=1)] == [1] * 500  # one at a time
+  assert [len(t) for t, _, _ in plan_batches(10, 50, env_bytes=1, budget=1 << 40)] == [500]
 
 
 def test_stacked_init_tables_are_the_tables_of_their_seeds():
@@ -413,7 +437,8 @@ def test_a_complete_rlds_demo_cache_on_a_read_only_filesystem_is_used_without_it
 def test_expert_progress_ticks_once_each_segment_has_run(monkeypatch):
   """The demo bar moves when a recorded segment has finished, not when it was queued: jax runs
   the segments asynchronously, so ticks at dispatch left the laptop bar at 0.1 of the first task for
-  its whole run (with a 1:50:22 estimate for a 7-minute job) and then jumped to the end."""
+  its whole run (with a 1:50:22 estimate for a 7-minute job) and then jumped to the end. Each segment's
+  record is fetched to the host (which waits for it) before its tick."""
   import jax
   import jax.numpy as jnp
   from types import SimpleNamespace
@@ -422,11 +447,12 @@ def test_expert_progress_ticks_once_each_segment_has_run(monkeypatch):
   init_fn = lambda task_ids, init_ids, noise: (jnp.zeros(2),)
   seg_fn = lambda carry, tables, seg: (carry, {"x": jnp.zeros((seg, 2))})
   monkeypatch.setattr(expert_lib, "_rollout_fns", lambda env, expert, max_steps: (init_fn, seg_fn, None))
-  ready = jax.block_until_ready
-  monkeypatch.setattr(expert_lib.jax, "block_until_ready", lambda x: (events.append("ready"), ready(x))[1])
-  expert_lib.run_expert(None, [0, 0], [0, 1], max_steps=50, record=True, expert=SimpleNamespace(tables=None),
-                        progress=events.append)
+  get = jax.device_get
+  monkeypatch.setattr(expert_lib.jax, "device_get", lambda x: (events.append("ready"), get(x))[1])
+  _, traj = expert_lib.run_expert(None, [0, 0], [0, 1], max_steps=50, record=True,
+                                  expert=SimpleNamespace(tables=None), progress=events.append)
   assert events == ["ready", 25, "ready", 50]
+  assert isinstance(traj["x"], np.ndarray) and traj["x"].shape == (50, 2)  # host arrays, whole rollout
 
 
 def test_expert_eval_refuses_a_bad_noise_and_a_results_file_of_another_noise(tmp_path, capsys):
@@ -463,8 +489,8 @@ def test_noise_flags_are_kept_with_pushes_only(monkeypatch):
           "noised": np.ones((T, B), bool), "images": np.zeros((T, B, 2, 2, 2, 3), np.uint8)}
   state = SimpleNamespace(success=np.ones(B, bool), steps=np.full(B, T))
   monkeypatch.setattr(expert_lib, "run_expert", lambda *a, **k: (state, traj))
-  env = SimpleNamespace(instructions=lambda ids: ["x"], cameras=("agentview", "wrist"))
-  iid, _ = generate._episodes_for_task(env, None, 0, [0, 1], action_noise=0.1, noise_burst=0)
-  pushed, _ = generate._episodes_for_task(env, None, 0, [0, 1], action_noise=0.1, noise_burst=4)
+  env = SimpleNamespace(instructions=lambda ids: ["x"] * len(ids), cameras=("agentview", "wrist"))
+  iid, _ = generate._episodes_for_batch(env, None, [0, 0], [0, 1], action_noise=0.1, noise_burst=0)
+  pushed, _ = generate._episodes_for_batch(env, None, [0, 0], [0, 1], action_noise=0.1, noise_burst=4)
   assert all("action_noised" not in ep for ep in iid)
   assert all(ep["action_noised"].shape == (T,) and ep["action_noised"].all() for ep in pushed)

@@ -128,7 +128,7 @@ def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=Non
   labels can be learned from (`noised` below; the window pipeline masks labels past a push).
 
   Returns (final EnvState, trajectory dict or None). With record=True the
-  trajectory holds images [T, B, V, H, W, 3], proprio [T, B, 8] (the obs the
+  trajectory holds numpy arrays (on the host) images [T, B, V, H, W, 3], proprio [T, B, 8] (the obs the
   action was taken from), joint_state [T, B, 7] (arm joints), actions [T, B, 7],
   noised [T, B] bool (the executed action carried injected noise) and done [T, B] (done
   *before* the step, i.e. padding to drop), recorded in
@@ -154,13 +154,12 @@ def run_expert(env, task_ids, init_ids, max_steps=None, record=False, expert=Non
   parts = []
   for i in range(max_steps // seg):
     carry, out = seg_fn(carry, expert.tables, seg)
-    parts.append(out)
+    # Each segment's record to the host as it ends: the device holds one segment's frames, not the
+    # whole rollout twice over (a concatenation on the device), so a batch of hundreds of envs fits.
+    parts.append(jax.device_get(out))
     if progress is not None:
-      # jax queues the segments and returns at once: wait for this one, or the bar would stand
-      # still at the first tick for the whole rollout (one sync per segment of ~25 steps).
-      jax.block_until_ready(carry)
       progress((i + 1) * seg)
-  traj = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
+  traj = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *parts)
   return carry[0], traj
 
 

@@ -29,28 +29,29 @@ def suite_names(spec: str) -> tuple:
   return names
 
 
-def _episodes_for_task(env, expert, task_id, init_ids, keep_failed=False, progress=None, action_noise=0.0,
+def _episodes_for_batch(env, expert, task_ids, init_ids, keep_failed=False, progress=None, action_noise=0.0,
                        noise_seed=0, noise_burst=0):
-  import jax
+  """One expert rollout of a batch of (task, init) pairs, tasks mixed: ([episode or None per pair],
+  success [B] bool). None where the expert failed (unless keep_failed)."""
   from ddvla_jax.envs import expert as expert_lib
-  tids = np.full((len(init_ids),), task_id, np.int32)
+  tids = np.asarray(task_ids, np.int32)
   state, traj = expert_lib.run_expert(env, tids, np.asarray(init_ids, np.int32), record=True,
                                       expert=expert, progress=progress, action_noise=action_noise,
                                       noise_seed=noise_seed, noise_burst=noise_burst)
-  traj = jax.device_get(traj)
   success = np.asarray(state.success)
   steps = np.asarray(state.steps)
-  instr = env.instructions([task_id])[0]
+  instr = env.instructions(tids)
   views = list(env.cameras)
   out = []
-  for b in range(len(init_ids)):
+  for b in range(len(tids)):
     if not (success[b] or keep_failed):
+      out.append(None)
       continue
     n = int(steps[b])
     ep = {"state": np.asarray(traj["proprio"][:n, b], np.float32),
           "action": np.asarray(traj["actions"][:n, b], np.float32),
           "joint_state": np.asarray(traj["joint_state"][:n, b], np.float32),
-          "language_instruction": instr}
+          "language_instruction": instr[b]}
     # Which executed actions a push noised: the pipeline masks the labels they make unforeseeable. Not for
     # i.i.d. noise (every step noised: only chunk position 0 would train), which trains unmasked as on RLDS.
     if action_noise > 0 and noise_burst > 0:
@@ -77,16 +78,38 @@ def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation=
 
 
 SEED_STRIDE = 7919   # init seed of the k-th table of 50 inits beyond the first: rng_seed + SEED_STRIDE * k
-MAX_BATCH = 200      # inits per expert batch (a 128 px batch records ~30 MB of frames per episode)
+# Recorded frame bytes per expert batch (the host holds about twice this while a batch is cut into episodes).
+# On a GPU one control step costs about the same at 50 envs as at 500 (env_throughput: 4822 steps/s at
+# B = 64, 24101 at B = 512, H100), so a suite's tasks share batches; on a CPU the cost is per env, and the
+# smaller budget only bounds the memory.
+FRAME_BUDGET = {"cpu": 2 << 30, "gpu": 8 << 30}
+
+
+def plan_batches(num_tasks: int, per_task: int, env_bytes: int, budget: int) -> list:
+  """The first pass over a suite's (task, init) pairs, task-major, cut into equal batches (one compiled
+  rollout serves them all): [(task ids [B], init ids [B], real)], where the last batch repeats its
+  final pair to fill B and `real` counts the pairs that are not repeats. B is the most envs whose
+  frames (`env_bytes` each) fit `budget`, evened out over the batches."""
+  pairs = [(t, i) for t in range(num_tasks) for i in range(per_task)]
+  cap = max(1, min(len(pairs), budget // max(1, env_bytes)))
+  n = -(-len(pairs) // cap)
+  b = -(-len(pairs) // n)
+  out = []
+  for a in range(0, len(pairs), b):
+    chunk = pairs[a:a + b]
+    real = len(chunk)
+    chunk = chunk + [chunk[-1]] * (b - real)
+    out.append((np.array([t for t, _ in chunk], np.int32), np.array([i for _, i in chunk], np.int32), real))
+  return out
 
 
 def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation, progress, stats,
                          action_noise=0.0, noise_burst=0):
   """Per task, inits 0..E-1 of the stacked tables of seeds rng_seed + SEED_STRIDE * k (k < ceil(E / 50),
-  one env, so one compiled expert rollout and batches of up to MAX_BATCH inits), then, for inits
-  the expert failed, the tables of further seeds until E demos are kept. With action_noise > 0 the
-  executed actions are noised (`expert.run_expert`; in bursts of `noise_burst` steps when > 0), a noise
-  stream per (task, table, first init)."""
+  one env, so one compiled expert rollout), run in batches that mix the suite's tasks (`plan_batches`),
+  then, for inits the expert failed, the tables of further seeds until E demos are kept; yielded task by
+  task in init order as each task completes. With action_noise > 0 the executed actions are noised
+  (`expert.run_expert`; in bursts of `noise_burst` steps when > 0), a noise stream per batch."""
   import jax
   from ddvla_jax.envs import expert as expert_lib
   from ddvla_jax.envs import suite as suite_lib
@@ -95,13 +118,17 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
   seeds = tuple(rng_seed + SEED_STRIDE * k for k in range(n_tables))
   env = suite_lib.make_env(suite, perturbation, image_size=image_size, seed=seeds[0] if n_tables == 1 else seeds)
   expert = expert_lib.Expert(env)
+  backend = jax.default_backend()
+  limit = int(np.max(env.max_steps(np.arange(env.num_tasks, dtype=np.int32))))
+  env_bytes = limit * len(env.cameras) * image_size * image_size * 3
+  batches = plan_batches(env.num_tasks, episodes_per_task, env_bytes,
+                         FRAME_BUDGET["cpu" if backend == "cpu" else "gpu"])
   bar = None
   if progress:
     from tqdm import tqdm
-    backend = jax.default_backend()
     print(f"generating {env.num_tasks * episodes_per_task} expert demos of the {suite} suite at {image_size} px "
-          f"on {backend} (cached once); the first task also compiles the expert and renderer"
-          + (" (a few minutes on a CPU)" if backend == "cpu" else ""), flush=True)
+          f"on {backend} in {len(batches)} batch(es) of {len(batches[0][0])} (cached once); the first batch also "
+          "compiles the expert and renderer" + (" (a few minutes on a CPU)" if backend == "cpu" else ""), flush=True)
     # Progress in tasks, moved every few control steps so a CPU run shows a rate at once.
     bar = tqdm(total=env.num_tasks, desc=f"mjx {suite} demos", unit="task",
                bar_format="{l_bar}{bar}| {n:.1f}/{total} tasks [{elapsed}<{remaining}{postfix}]")
@@ -116,37 +143,48 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
       extra[k] = (e, expert_lib.Expert(e))
     return extra[k]
 
-  for t in range(env.num_tasks):
-    limit = int(np.max(env.max_steps(np.full((1,), t, np.int32))))
-    stacked = iter([(env, expert, np.arange(a, min(a + MAX_BATCH, episodes_per_task)))
-                    for a in range(0, episodes_per_task, MAX_BATCH)])
-    done, k = 0, n_tables
-    while done < episodes_per_task:
-      batch = next(stacked, None)
-      if batch is None:  # inits the expert failed: as many more from the next seed's table
-        if k > n_tables + 4 and done == 0:
-          raise RuntimeError(f"expert never succeeds on {suite}/{env.task_names[t]}")
-        batch = (*env_at(k), np.arange(min(NUM_INITS, episodes_per_task - done)))
-        k += 1
-      e, ex, ids = batch
-      tick = None
-      if bar is not None:
-        base, span = bar.n, len(ids) / episodes_per_task / limit  # this batch's share of the task
-        tick = lambda steps, base=base, span=span: bar.update(min(base + steps * span, t + 1) - bar.n)
-      noise_seed = (rng_seed * 1_000_003 + t * 10_007 + k * 101 + int(ids[0])) % (2 ** 31)
-      eps, succ = _episodes_for_task(e, ex, t, ids, progress=tick, action_noise=action_noise, noise_seed=noise_seed,
-                                     noise_burst=noise_burst)
+  def run(e, ex, tids, iids, share, first_task, k):
+    """One rollout; `share`: the tasks' worth of the bar it moves."""
+    tick = None
+    if bar is not None:
+      base, span = bar.n, share / limit
+      tick = lambda steps, base=base, span=span: bar.update(min(base + steps * span, env.num_tasks) - bar.n)
+    noise_seed = (rng_seed * 1_000_003 + first_task * 10_007 + k * 101 + int(iids[0])) % (2 ** 31)
+    return _episodes_for_batch(e, ex, tids, iids, progress=tick, action_noise=action_noise, noise_seed=noise_seed,
+                               noise_burst=noise_burst)
+
+  got = {t: [] for t in range(env.num_tasks)}   # the first pass's kept episodes per task, init order
+  covered = 0                                   # tasks whose first-pass pairs have all run
+  for tids, iids, real in batches:
+    eps, succ = run(env, expert, tids, iids, real / episodes_per_task, int(tids[0]), n_tables)
+    for t, ep, ok in zip(tids[:real], eps[:real], succ[:real]):
       if stats is not None:
-        stats.setdefault(env.task_names[t], []).extend(succ.tolist())
-      for ep in eps[:episodes_per_task - done]:
-        done += 1
+        stats.setdefault(env.task_names[int(t)], []).append(bool(ok))
+      if ep is not None:
+        got[int(t)].append(ep)
+    # A task is complete once the batch holding its last init has run.
+    last = int(tids[real - 1]) if int(iids[real - 1]) == episodes_per_task - 1 else int(tids[real - 1]) - 1
+    for t in range(covered, last + 1):
+      kept_t = got.pop(t)[:episodes_per_task]
+      k = n_tables
+      while len(kept_t) < episodes_per_task:  # inits the expert failed: as many more from the next seed's table
+        if k > n_tables + 4 and not kept_t:
+          raise RuntimeError(f"expert never succeeds on {suite}/{env.task_names[t]}")
+        e, ex = env_at(k)
+        need = np.arange(min(NUM_INITS, episodes_per_task - len(kept_t)), dtype=np.int32)
+        more, succ = run(e, ex, np.full(len(need), t, np.int32), need, 0.0, t, k)
+        if stats is not None:
+          stats.setdefault(env.task_names[t], []).extend(bool(x) for x in succ)
+        kept_t += [ep for ep in more if ep is not None][:episodes_per_task - len(kept_t)]
+        k += 1
+      for ep in kept_t:
         kept += 1
         yield ep
       if bar is not None:
         bar.set_postfix_str(f"{kept} demos")
-    if bar is not None:
-      bar.update(t + 1 - bar.n)
+    covered = last + 1
   if bar is not None:
+    bar.update(env.num_tasks - bar.n)
     bar.close()
 
 
