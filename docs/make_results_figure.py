@@ -107,6 +107,7 @@ SUITES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("spatial: mini 5k + previous action (EMA)", RECIPES[[r[0] for r in RECIPES].index("mini 5k + previous action (its EMA)")][1]),
     ("object: small 3k", ("mjx_object_small_3k_seeds01_h200/seed0:eval_object_params",
                           "mjx_object_small_3k_seeds01_h200/seed1:eval_object_params")),
+    ("object: small 1000 demos, 5k (step 4500)", ("mjx_object_small_5k_ep100_seed0_h100:eval_object_step4500_params",)),
     ("goal: small 3k", ("mjx_goal_small_3k_seed0_h200:eval_goal_params", "mjx_goal_small_3k_seed1_h200:eval_goal_params")),
     ("goal: small 3k + previous action", ("mjx_goal_small_prevaction_3k_seed0_h100:eval_goal_params",
                                           "mjx_goal_small_prevaction_3k_seed1_h200:eval_goal_params",
