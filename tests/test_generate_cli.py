@@ -298,6 +298,7 @@ def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch
   monkeypatch.setattr(expert_lib, "Expert", lambda env: experts.append(env.seed) or ("expert", env.seed))
   # 10 steps x 2 views x 8 x 8 x 3 = 3840 frame bytes an env: a budget of 160 envs cuts 360 pairs into 3 of 120.
   monkeypatch.setitem(generate.FRAME_BUDGET, "cpu", 160 * 3840)
+  monkeypatch.setitem(generate.MAX_ENVS, "cpu", 1 << 30)   # (a CPU's own cap is one table's 50 envs)
 
   def episodes(env, expert, task_ids, init_ids, progress=None, action_noise=0.0, noise_seed=0, noise_burst=0):
     assert expert == ("expert", env.seed)  # each env is run with its own expert
@@ -327,6 +328,7 @@ def test_demos_beyond_the_tables_come_from_one_env_of_stacked_tables(monkeypatch
 
 
 def test_plan_batches_cuts_the_pairs_into_equal_batches_task_major():
+  from ddvla_jax.envs import generate
   from ddvla_jax.envs.generate import plan_batches
   plan = plan_batches(3, 5, env_bytes=10, budget=60)   # 15 pairs, at most 6 an env batch: 3 batches of 5
   assert [len(t) for t, _, _ in plan] == [5, 5, 5] and [r for _, _, r in plan] == [5, 5, 5]
@@ -338,6 +340,9 @@ def test_plan_batches_cuts_the_pairs_into_equal_batches_task_major():
   assert tids.tolist() == [1, 1, 1, 1] and iids.tolist() == [3, 4, 4, 4]   # repeats of the final pair
   assert [len(t) for t, _, _ in plan_batches(10, 50, env_bytes=1 << 40, budget=1)] == [1] * 500  # one at a time
   assert [len(t) for t, _, _ in plan_batches(10, 50, env_bytes=1, budget=1 << 40)] == [500]
+  # A CPU's cap, one table of 50 envs: each batch is one task's inits, as before tasks were batched together.
+  plan = plan_batches(10, 50, env_bytes=1, budget=1 << 40, max_envs=generate.MAX_ENVS["cpu"])
+  assert [len(t) for t, _, _ in plan] == [50] * 10 and all(len(set(t.tolist())) == 1 for t, _, _ in plan)
 
 
 def test_stacked_init_tables_are_the_tables_of_their_seeds():

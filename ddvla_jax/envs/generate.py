@@ -81,17 +81,18 @@ SEED_STRIDE = 7919   # init seed of the k-th table of 50 inits beyond the first:
 # Recorded frame bytes per expert batch (the host holds about twice this while a batch is cut into episodes).
 # On a GPU one control step costs about the same at 50 envs as at 500 (env_throughput: 4822 steps/s at
 # B = 64, 24101 at B = 512, H100), so a suite's tasks share batches; on a CPU the cost is per env, and the
-# smaller budget only bounds the memory.
+# batches stay at one table's 50 envs (as before this batching), which bound the memory.
 FRAME_BUDGET = {"cpu": 2 << 30, "gpu": 8 << 30}
+MAX_ENVS = {"cpu": 50, "gpu": 1 << 30}
 
 
-def plan_batches(num_tasks: int, per_task: int, env_bytes: int, budget: int) -> list:
+def plan_batches(num_tasks: int, per_task: int, env_bytes: int, budget: int, max_envs: int = 1 << 30) -> list:
   """The first pass over a suite's (task, init) pairs, task-major, cut into equal batches (one compiled
   rollout serves them all): [(task ids [B], init ids [B], real)], where the last batch repeats its
-  final pair to fill B and `real` counts the pairs that are not repeats. B is the most envs whose
-  frames (`env_bytes` each) fit `budget`, evened out over the batches."""
+  final pair to fill B and `real` counts the pairs that are not repeats. B is the most envs (at most
+  `max_envs`) whose frames (`env_bytes` each) fit `budget`, evened out over the batches."""
   pairs = [(t, i) for t in range(num_tasks) for i in range(per_task)]
-  cap = max(1, min(len(pairs), budget // max(1, env_bytes)))
+  cap = max(1, min(len(pairs), max_envs, budget // max(1, env_bytes)))
   n = -(-len(pairs) // cap)
   b = -(-len(pairs) // n)
   out = []
@@ -121,8 +122,8 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
   backend = jax.default_backend()
   limit = int(np.max(env.max_steps(np.arange(env.num_tasks, dtype=np.int32))))
   env_bytes = limit * len(env.cameras) * image_size * image_size * 3
-  batches = plan_batches(env.num_tasks, episodes_per_task, env_bytes,
-                         FRAME_BUDGET["cpu" if backend == "cpu" else "gpu"])
+  kind = "cpu" if backend == "cpu" else "gpu"
+  batches = plan_batches(env.num_tasks, episodes_per_task, env_bytes, FRAME_BUDGET[kind], MAX_ENVS[kind])
   bar = None
   if progress:
     from tqdm import tqdm

@@ -263,6 +263,13 @@ class VLA(nn.Module):
     Returns:
       action logits [B, L, K] float32; flow head: velocity [B, H, D] float32.
     """
+    return self._head(self.action_hidden(images, view_valid, proprio, prompt_ids, prompt_valid, action_tokens,
+                                         attention, time))
+
+  def action_hidden(self, images, view_valid, proprio, prompt_ids, prompt_valid, action_tokens,
+                    attention: Optional[str] = None, time: Optional[Array] = None) -> Array:
+    """`__call__` before the head: the last layer's hidden states of the action block [B, L, d]
+    (flow head: [B, H, d]). Probes read them (`evaluation.binding_probe`)."""
     c = self.config
     mode = attention or c.attention
     pre, pre_valid = self._prefix_embeddings(images, view_valid, proprio, prompt_ids, prompt_valid)
@@ -274,7 +281,7 @@ class VLA(nn.Module):
     positions = jnp.maximum(jnp.cumsum(valid, axis=1) - 1, 0).astype(jnp.int32)
     mask = masking.attention_mask(seg, valid, mode)
     hidden, _, _ = self.llm(inputs_embeds=x, positions=positions, attn_mask=mask, return_logits=False)
-    return self._head(hidden[:, p:])
+    return hidden[:, p:]
 
   def prefix(self, images, view_valid, proprio, prompt_ids, prompt_valid):
     """Runs the prefix once and returns the decoding state.

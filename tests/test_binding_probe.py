@@ -1,0 +1,57 @@
+"""The object-suite binding probe (`ddvla_jax.evaluation.binding_probe`): its labels are where the named
+item stands, and its head and training learn a label the prompt alone decides."""
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from ddvla_jax.envs import suite as suite_lib
+from ddvla_jax.envs.tasks import OBJ_SPOTS
+from ddvla_jax.evaluation import binding_probe
+
+
+def _tiny_cfg():
+  import importlib.util
+  import os
+  spec = importlib.util.spec_from_file_location("mjx_cfg", os.path.join(os.path.dirname(__file__), "..", "configs", "mjx.py"))
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  cfg = mod.get_config("tiny")
+  cfg.data.suite = "object"
+  return cfg
+
+
+def test_scene_labels_are_the_spot_of_the_item_the_instruction_names():
+  d = binding_probe.scenes("object", 0, image_size=8)
+  env = suite_lib.make_env("object", image_size=8, seed=0)
+  assert d["images"].shape == (500, len(env.cameras), 8, 8, 3) and d["images"].dtype == np.uint8
+  # Where item0 (the named item) stands after a reset, read from the physics state, not the init tables.
+  sel = np.arange(0, 500, 7)
+  state = env.reset(jax.random.PRNGKey(0), d["task"][sel], np.tile(np.arange(50), 10)[sel])
+  xy = np.asarray(state.data.xpos)[:, env.body_id("item0"), :2]
+  nearest = np.linalg.norm(xy[:, None] - np.asarray(OBJ_SPOTS)[None], axis=-1).argmin(1)
+  np.testing.assert_array_equal(d["spot"][sel], nearest)
+  assert sorted(np.bincount(d["spot"], minlength=4) > 50) == [True] * 4   # every spot holds the target often
+  names = [n.replace("_", " ") for n in env.task_names]
+  assert all(names[t] in instr for t, instr in zip(d["task"], d["instruction"]))
+  with pytest.raises(ValueError, match="object suite"):
+    binding_probe.scenes("spatial", 0, image_size=8)
+
+
+def test_the_probe_learns_a_spot_that_the_instruction_alone_decides(monkeypatch, tmp_path):
+  """Blank images, the spot a function of the task: only the prompt tokens tell the head the answer, so
+  a probe whose features or head did not see them would stay at chance (25%)."""
+  made = binding_probe.scenes("object", 0, image_size=8)   # one render serves both splits
+
+  def fake(suite, seed, image_size, batch=100):
+    d = dict(made, images=np.zeros((len(made["task"]), made["images"].shape[1], image_size, image_size, 3), np.uint8))
+    d["spot"] = (d["task"] % 4).astype(np.int32)
+    return d
+
+  monkeypatch.setattr(binding_probe, "scenes", fake)
+  res = binding_probe.run(_tiny_cfg(), str(tmp_path), steps=80, batch_size=32, lr=3e-3, eval_every=40, progress=False)
+  assert res["rows"][-1]["test_accuracy"] > 0.9
+  saved = json.load(open(tmp_path / "binding_probe.json"))
+  assert saved["rows"][-1]["test_accuracy"] == res["rows"][-1]["test_accuracy"] and saved["chance"] == 0.25
+  assert (tmp_path / "binding_probe.png").exists()
