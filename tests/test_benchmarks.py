@@ -841,3 +841,33 @@ def test_mjx_train_eval_samples_the_load_and_keeps_the_demos_fingerprint(tmp_pat
   assert time.time() - t < 30  # subprocess.run returned: no sampler held the pipes for its 60 s sleep
   first = (tmp_path / "out" / "loadavg.txt").read_text().splitlines()[0].split()
   assert len(first) == 2 and abs(int(first[0]) - t) < 30 and float(first[1]) >= 0
+
+
+def test_eval_throughput_reads_only_gpu_500_episode_diffusion_evals(tmp_path):
+  et = _script("eval_throughput")
+  from ddvla_jax.envs.tasks import MAX_STEPS, SUITES
+
+  def write(name, suite, device, wall, **over):
+    d = tmp_path / "mjx_x_small_y" / name
+    d.mkdir(parents=True)
+    r = {"benchmark": "mjx", "suite": suite, "perturbation": None, "episodes": 500, "device": device,
+         "decoder": {"decoder": "diffusion", "steps": 12}, "wall_time_s": wall, "compile_time_s": 20.0,
+         "compile_cache_hit": True, **over}
+    (d / "results.json").write_text(json.dumps(r))
+  for i, s in enumerate(SUITES):
+    write(f"a_{s}", s, "gpu:H", 10.0 * (i + 1))
+  write("b_spatial", "spatial", "gpu:H", 30.0)                       # spatial median of 10 and 30: 20
+  write("cpu", "spatial", "cpu:cpu", 999.0)                          # skipped: not a GPU
+  write("ood", "goal", "gpu:H", 999.0, perturbation="lang")          # skipped: OOD
+  write("t1", "goal", "gpu:H", 999.0, decoder={"decoder": "diffusion", "steps": 1})  # skipped: another decoder
+  out = tmp_path / "et.json"
+  assert et.main(["--glob", str(tmp_path / "mjx_*"), "--out", str(out)]) == 0
+  rep = json.loads(out.read_text())
+  assert len(rep["rows"]) == 5
+  spatial = next(t for t in rep["table"] if t["suite"] == "spatial")
+  assert spatial["runs"] == 2 and spatial["wall_s_median"] == 20.0
+  assert spatial["env_steps_per_s"] == pytest.approx(500 * MAX_STEPS["spatial"] / 20.0)
+  (total,) = rep["all_four"]
+  assert total["wall_s"] == pytest.approx(20 + 20 + 30 + 40) and total["episodes"] == 2000
+  with pytest.raises(SystemExit, match="no GPU"):
+    et.main(["--glob", str(tmp_path / "nothing_*"), "--out", str(out)])

@@ -6,18 +6,14 @@ import jax
 import numpy as np
 import pytest
 
+from _fixtures import load_module
 from ddvla_jax.envs import suite as suite_lib
 from ddvla_jax.envs.tasks import OBJ_SPOTS
 from ddvla_jax.evaluation import binding_probe
 
 
 def _tiny_cfg():
-  import importlib.util
-  import os
-  spec = importlib.util.spec_from_file_location("mjx_cfg", os.path.join(os.path.dirname(__file__), "..", "configs", "mjx.py"))
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  cfg = mod.get_config("tiny")
+  cfg = load_module("configs/mjx.py").get_config("tiny")
   cfg.data.suite = "object"
   return cfg
 
