@@ -18,8 +18,14 @@ def _tiny_cfg():
   return cfg
 
 
-def test_scene_labels_are_the_spot_of_the_item_the_instruction_names():
-  d = binding_probe.scenes("object", 0, image_size=8)
+@pytest.fixture(scope="module")
+def object_scenes():
+  """The eval tables' first frames at 8 px, rendered once for the module's tests."""
+  return binding_probe.scenes("object", 0, image_size=8)
+
+
+def test_scene_labels_are_the_spot_of_the_item_the_instruction_names(object_scenes):
+  d = object_scenes
   env = suite_lib.make_env("object", image_size=8, seed=0)
   assert d["images"].shape == (500, len(env.cameras), 8, 8, 3) and d["images"].dtype == np.uint8
   # Where item0 (the named item) stands after a reset, read from the physics state, not the init tables.
@@ -35,10 +41,10 @@ def test_scene_labels_are_the_spot_of_the_item_the_instruction_names():
     binding_probe.scenes("spatial", 0, image_size=8)
 
 
-def test_the_probe_learns_a_spot_that_the_instruction_alone_decides(monkeypatch, tmp_path):
+def test_the_probe_learns_a_spot_that_the_instruction_alone_decides(monkeypatch, tmp_path, object_scenes):
   """Blank images, the spot a function of the task: only the prompt tokens tell the head the answer, so
   a probe whose features or head did not see them would stay at chance (25%)."""
-  made = binding_probe.scenes("object", 0, image_size=8)   # one render serves both splits
+  made = object_scenes   # one render serves both splits
 
   def fake(suite, seed, image_size, batch=100):
     d = dict(made, images=np.zeros((len(made["task"]), made["images"].shape[1], image_size, image_size, 3), np.uint8))
