@@ -190,8 +190,7 @@ def figure(result: dict, path: str) -> None:
   ax.set_title(f"binding probe: {result['preset']}, {result['suite']}, {result['image_size']} px, {result['device']}",
                fontsize=9)
   ax.legend(fontsize=8)
-  figures.save(fig, path)
-  plt.close(fig)
+  figures.save(fig, path)  # (closes the figure)
 
 
 def main(argv):
