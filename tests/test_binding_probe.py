@@ -52,8 +52,14 @@ def test_the_probe_learns_a_spot_that_the_instruction_alone_decides(monkeypatch,
     return d
 
   monkeypatch.setattr(binding_probe, "scenes", fake)
+  written = []   # what a job cut after each write would have left on disk
+  real_write = binding_probe._write
+  monkeypatch.setattr(binding_probe, "_write", lambda out, r: (written.append(json.loads(json.dumps(r))), real_write(out, r)))
   res = binding_probe.run(_tiny_cfg(), str(tmp_path), steps=80, batch_size=32, lr=3e-3, eval_every=40, progress=False)
   assert res["rows"][-1]["test_accuracy"] > 0.9
   saved = json.load(open(tmp_path / "binding_probe.json"))
   assert saved["rows"][-1]["test_accuracy"] == res["rows"][-1]["test_accuracy"] and saved["chance"] == 0.25
   assert (tmp_path / "binding_probe.png").exists()
+  # The first evaluation is on disk before training goes on, marked incomplete.
+  assert [len(w["rows"]) for w in written][:1] == [1] and not written[0]["complete"]
+  assert written[0]["rows"][0]["step"] == 40 and saved["complete"]

@@ -132,6 +132,16 @@ def run(cfg, out: str, steps: int = 600, batch_size: int = 64, lr: float = 3e-4,
     per_task = {int(t): float((pred[d["task"] == t] == d["spot"][d["task"] == t]).mean()) for t in np.unique(d["task"])}
     return float((pred == d["spot"]).mean()), per_task, np.bincount(pred, minlength=4).tolist()
 
+  dev = jax.devices()[0]
+  header = {"suite": suite, "preset": cfg.model.preset, "image_size": mc.image_size, "num_views": v,
+            "attention": mc.attention, "steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed,
+            "train_scenes": int(len(train["spot"])), "test_scenes": int(len(test["spot"])),
+            "train_seeds": list(TRAIN_SEEDS), "test_seed": TEST_SEED,
+            "tasks": sorted(int(t) for t in np.unique(train["task"])),
+            "chance": 0.25, "test_majority_spot_share": float(np.bincount(test["spot"], minlength=4).max() / len(test["spot"])),
+            "scenes_s": round(t_scenes, 1),
+            "device": "cpu" if dev.platform == "cpu" else f"{dev.platform}:{dev.device_kind}",
+            "param_count": int(vla_lib.param_count(vla_params))}
   rng = np.random.default_rng(seed)
   rows, bar = [], None
   if progress:
@@ -152,26 +162,23 @@ def run(cfg, out: str, steps: int = 600, batch_size: int = 64, lr: float = 3e-4,
                    "train_batch_accuracy": float(np.mean([r[1] for r in recent])),
                    "test_accuracy": test_acc, "test_accuracy_per_task": per_task, "test_predicted_spots": counts})
       recent = []
+      # Written at every evaluation, not only at the end: a probe cut by a job's time limit keeps its rows.
+      _write(out, dict(header, rows=rows, complete=s == steps, train_s=round(time.time() - t1, 1)))
       if bar is not None:
         bar.write(f"step {s}: train loss {rows[-1]['train_loss']:.3f}, train batch accuracy "
                   f"{rows[-1]['train_batch_accuracy']:.1%}, test accuracy {test_acc:.1%}")
   if bar is not None:
     bar.close()
-  dev = jax.devices()[0]
-  result = {"suite": suite, "preset": cfg.model.preset, "image_size": mc.image_size, "num_views": v,
-            "attention": mc.attention, "steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed,
-            "train_scenes": int(len(train["spot"])), "test_scenes": int(len(test["spot"])),
-            "train_seeds": list(TRAIN_SEEDS), "test_seed": TEST_SEED,
-            "tasks": sorted(int(t) for t in np.unique(train["task"])),
-            "chance": 0.25, "test_majority_spot_share": float(np.bincount(test["spot"], minlength=4).max() / len(test["spot"])),
-            "rows": rows, "scenes_s": round(t_scenes, 1), "train_s": round(time.time() - t1, 1),
-            "device": "cpu" if dev.platform == "cpu" else f"{dev.platform}:{dev.device_kind}",
-            "param_count": int(vla_lib.param_count(vla_params))}
-  os.makedirs(out, exist_ok=True)
-  with open(os.path.join(out, "binding_probe.json"), "w") as f:
-    json.dump(result, f, indent=1)
+  result = dict(header, rows=rows, complete=True, train_s=round(time.time() - t1, 1))
+  _write(out, result)
   figure(result, os.path.join(out, "binding_probe.png"))
   return result
+
+
+def _write(out: str, result: dict) -> None:
+  """DIR/binding_probe.json, replaced whole (a reader never sees half a file)."""
+  from ddvla_jax import fileio
+  fileio.atomic_write(os.path.join(out, "binding_probe.json"), json.dumps(result, indent=1))
 
 
 def figure(result: dict, path: str) -> None:
