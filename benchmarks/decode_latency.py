@@ -71,6 +71,9 @@ def parse_args(argv=None):
                   help="also report the action-logit error of every non-native --weights format against "
                        "the native params (one VLA forward at B=1; --variants may then be empty)")
   ap.add_argument("--compile-threads", type=int, default=3, help="variants compiled concurrently")
+  ap.add_argument("--profile-calls", type=int, default=0,
+                  help="also trace this many calls of each variant with jax.profiler and add where the device "
+                       "time goes to its row (`profile`: busy / idle ms, kernels per call, by category)")
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--append", action="store_true",
                   help="keep the rows already in --out (same device and shapes) and add these")
@@ -133,10 +136,10 @@ def main(argv=None) -> dict:
       for row in bench.measure_variants(lcfg, params, args.variants, b, args.steps, repeats=args.repeats,
                                         warmup=args.warmup, bandwidth=bandwidth, peak=peak, end_to_end=False,
                                         weights=args.weights, threads=args.compile_threads, seed=args.seed + 1,
-                                        log=bench.log):
+                                        log=bench.log, profile_calls=args.profile_calls):
         row["layout"] = layout
         report["results"] = [r for r in report["results"] if _key(r) != _key(row)] + [row]
-        bench.log(" ".join(f"{k}={v}" for k, v in row.items() if k != "tokens"))
+        bench.log(" ".join(f"{k}={v}" for k, v in row.items() if k not in ("tokens", "profile")))
         bench.write_report(report, args.out, args.md, markdown(report))
     for weights in args.weights if args.logits_error else ():
       if weights != "native":
@@ -178,6 +181,18 @@ def markdown(report: dict) -> str:
   text = head + "\n\n" + bench.markdown_table(
       ["variant", "layout", "weights", "B", "LLM passes", "ms / chunk", "ms / sample", "weight-read floor ms",
        "roofline floor ms", "x floor", "x weight read"], rows)
+  prof = [r for r in report["results"] if r.get("profile")]
+  if prof:
+    text += ("\n\nWhere the device time goes (`ddvla_jax.profiling`, a `jax.profiler` trace of "
+             f"{prof[0]['profile']['calls']} calls per row): busy = the union of the kernels' intervals, idle = "
+             "wall - busy (launch and host overhead); the top categories' shares of the summed kernel time.\n\n")
+    text += bench.markdown_table(
+        ["variant", "layout", "weights", "B", "wall ms", "busy ms", "idle ms", "kernels / chunk", "mean kernel us",
+         "by category"],
+        [[r["variant"], r.get("layout"), r.get("weights", "native"), r["batch"], p.get("wall_ms_per_call"),
+          p["busy_ms_per_call"], p.get("idle_ms_per_call"), p["ops_per_call"], p["mean_op_us"],
+          ", ".join(f"{c} {100 * v['share']:.0f}%" for c, v in list(p["by_category"].items())[:4])]
+         for r in prof for p in [r["profile"]]])
   if report.get("logits_error"):
     text += "\n\nAction-logit error against the native weights (one VLA forward, B=1, random weights):\n\n"
     text += bench.markdown_table(["layout/weights", "max abs", "rel RMS", "argmax agreement"],

@@ -18,6 +18,7 @@
 #   bash benchmarks/gpu_suite.sh policy      # Policy.infer end to end at openvla_7b shapes, 2 views, B=1 (<4 min)
 #   bash benchmarks/gpu_suite.sh train       # train throughput + MFU (small) (<3 min)
 #   bash benchmarks/gpu_suite.sh expert      # expert table, all 50 inits of all 40 tasks
+#   bash benchmarks/gpu_suite.sh profile     # 7B decode B=1 (diffusion, AR) and B=8 traced: busy / idle ms, kernels (<6 min)
 #
 # The decode parts append to one $OUT/decode_latency.json (+ .md); every row there carries its
 # floors and ratios (ddvla_jax/perf.py).
@@ -26,8 +27,8 @@
 # Every step has its own timeout and every benchmark writes its rows as it
 # goes, so a part cut short keeps what it measured.
 set -u
-PART=${1:?usage: gpu_suite.sh env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert}
-case "$PART" in env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert) ;; *) echo "unknown part $PART (env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert)"; exit 2 ;; esac
+PART=${1:?usage: gpu_suite.sh env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile}
+case "$PART" in env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile) ;; *) echo "unknown part $PART (env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile)"; exit 2 ;; esac
 OUT=${OUT:-/tmp/gpu_out}; mkdir -p "$OUT"
 # The device returns at most 8 files of $OUT (16 MiB each): with BUNDLE=1 (default) the parts
 # write to a /tmp/gpu_raw.* dir and, after every step, everything is packed into $OUT/results.tgz
@@ -153,7 +154,7 @@ case "$PART" in
       wait
       for s in "${seeds[@]}"; do echo "--- seed $s"; tail -5 "$OUT/mjx_train_eval_seed$s.log"; done
     fi ;;
-  latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train)
+  latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|profile)
     C="--compile-cache $JAX_COMPILATION_CACHE_DIR"
     D="python3 benchmarks/decode_latency.py --append $C --out $OUT/decode_latency.json --md $OUT/decode_latency.md"
   ;;&
@@ -165,6 +166,10 @@ case "$PART" in
   latency|decode_extra)
     step 110 decode_full $D --variants dd_full --batch-sizes 1
     step 120 decode_fused $D --variants dd_cache --batch-sizes 1 --layouts fused ;;&
+  profile)  # where the 7B decode's device time goes (ddvla_jax.profiling): its own file, not decode_latency.json
+    P="python3 benchmarks/decode_latency.py $C --append --profile-calls 5 --out $OUT/decode_profile.json --md $OUT/decode_profile.md"
+    step 230 decode_profile $P --variants dd_cache,ar --batch-sizes 1
+    step 120 decode_profile_b8 $P --variants dd_cache --batch-sizes 8 ;;
   quant)
     step 230 decode_quant $D --variants dd_cache,ar --batch-sizes 1 --weights native,int8,fp8 ;;
   quant_operand)

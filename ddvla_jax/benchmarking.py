@@ -361,7 +361,8 @@ def device_call(policy, obs: Dict[str, Any], rng):
 def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: int, *, repeats: int, warmup: int,
                      bandwidth: Optional[float], peak: Optional[float], end_to_end: bool = True,
                      weights: Sequence[str] = ("native",), threads: int = 1, seed: int = 1,
-                     log: Callable[[str], None] = print, decode_changes: Optional[Dict[str, Any]] = None):
+                     log: Callable[[str], None] = print, decode_changes: Optional[Dict[str, Any]] = None,
+                     profile_calls: int = 0):
   """Yields one row per (serving weight format, variant) for `batch` rows: timings, floors
   (`perf.chunk_floors` on the served params) and ratios, or `error` (e.g. OOM) without stopping the others.
 
@@ -370,6 +371,8 @@ def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: in
   time (its first call). Then per policy: `device_ms_*`, the jitted function on device-resident
   inputs; with `end_to_end`, `ms_*`, the whole `Policy.infer` (otherwise `ms_*` are the device
   numbers). Ratios are of `ms_median`; `tokens` holds row 0's tokens (formats can be compared).
+  `profile_calls` > 0: also `profile`, where the device time of that many calls of the jitted
+  function goes (`ddvla_jax.profiling.profile`: busy and idle ms, kernels per call, by category).
   """
   from ddvla_jax import perf, quantize
   obs = random_observation(cfg, batch, seed)
@@ -403,6 +406,9 @@ def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: in
           stats = summarize_ms(time_calls(lambda: policy.infer(obs, rng), repeats=repeats, warmup=1)[0])
         row.update(stats, ms_per_sample=round(stats["ms_median"] / batch, 3), **perf.ratios(stats["ms_median"], row))
         row["tokens"] = tokens[0].tolist()
+        if profile_calls:
+          from ddvla_jax import profiling
+          row["profile"] = profiling.profile(fn, args, profile_calls)
       except Exception as e:  # noqa: BLE001  (e.g. OOM at a large batch: keep the other rows)
         err = e
     if err is not None:

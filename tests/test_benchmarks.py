@@ -86,7 +86,7 @@ def _decode_latency(tmp_path, *args):
 
 def test_decode_latency_tiny_report(tmp_path):
   """benchmarks/decode_latency.py runs every variant at a tiny shape on CPU; every row has its floors."""
-  report, md = _decode_latency(tmp_path, "--variants", ",".join(perf.VARIANTS))
+  report, md = _decode_latency(tmp_path, "--variants", ",".join(perf.VARIANTS), "--profile-calls", "1")
   rows = {r["variant"]: r for r in report["results"]}
   assert set(rows) == set(perf.VARIANTS) and report["prefix_len"] == 12 and report["action_len"] == 14
   assert report["layouts"]["separate"]["param_bytes"]["vision_once"] == 0  # decode only: no towers
@@ -95,6 +95,11 @@ def test_decode_latency_tiny_report(tmp_path):
     assert r["llm_passes"] == len(perf.llm_passes(r["variant"], 12, 14, 12)) and r["layout"] == "separate"
     assert all(_positive(r[k]) for k in ("ms_median", "floor_ms", "x_floor", "x_weight_read")), r
   assert "exact prefix KV cache" in md and "x floor" in md
+  # --profile-calls: every row says where its device time went, and the table shows it.
+  for r in rows.values():
+    p = r["profile"]
+    assert p["calls"] == 1 and p["ops_per_call"] > 0 and 0 < p["busy_ms_per_call"] <= p["wall_ms_per_call"], p
+  assert "Where the device time goes" in md and "kernels / chunk" in md
 
 
 def test_decode_latency_appends_weight_formats_and_logits_error(tmp_path):
