@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from ddvla_jax import benchmarking as bench
-from ddvla_jax import hardware, perf, quantize
+from ddvla_jax import hardware, perf, profiling, quantize
 from ddvla_jax.models import vla as vla_lib
 
 LAYOUTS = ("separate", "fused")
@@ -181,18 +181,10 @@ def markdown(report: dict) -> str:
   text = head + "\n\n" + bench.markdown_table(
       ["variant", "layout", "weights", "B", "LLM passes", "ms / chunk", "ms / sample", "weight-read floor ms",
        "roofline floor ms", "x floor", "x weight read"], rows)
-  prof = [r for r in report["results"] if r.get("profile")]
+  prof = profiling.markdown(report["results"], ["variant", "layout", "weights", "B"],
+                            lambda r: (r["variant"], r.get("layout"), r.get("weights", "native"), r["batch"]))
   if prof:
-    text += ("\n\nWhere the device time goes (`ddvla_jax.profiling`, a `jax.profiler` trace of "
-             f"{prof[0]['profile']['calls']} calls per row): busy = the union of the kernels' intervals, idle = "
-             "wall - busy (launch and host overhead); the top categories' shares of the summed kernel time.\n\n")
-    text += bench.markdown_table(
-        ["variant", "layout", "weights", "B", "wall ms", "busy ms", "idle ms", "kernels / chunk", "mean kernel us",
-         "by category"],
-        [[r["variant"], r.get("layout"), r.get("weights", "native"), r["batch"], p.get("wall_ms_per_call"),
-          p["busy_ms_per_call"], p.get("idle_ms_per_call"), p["ops_per_call"], p["mean_op_us"],
-          ", ".join(f"{c} {100 * v['share']:.0f}%" for c, v in list(p["by_category"].items())[:4])]
-         for r in prof for p in [r["profile"]]])
+    text += "\n\n" + prof
   if report.get("logits_error"):
     text += "\n\nAction-logit error against the native weights (one VLA forward, B=1, random weights):\n\n"
     text += bench.markdown_table(["layout/weights", "max abs", "rel RMS", "argmax agreement"],

@@ -18,7 +18,7 @@
 #   bash benchmarks/gpu_suite.sh policy      # Policy.infer end to end at openvla_7b shapes, 2 views, B=1 (<4 min)
 #   bash benchmarks/gpu_suite.sh train       # train throughput + MFU (small) (<3 min)
 #   bash benchmarks/gpu_suite.sh expert      # expert table, all 50 inits of all 40 tasks
-#   bash benchmarks/gpu_suite.sh profile     # 7B decode B=1 (diffusion, AR) and B=8 traced: busy / idle ms, kernels (<6 min)
+#   bash benchmarks/gpu_suite.sh profile     # traced: 7B decode B=1 (diffusion, AR), small's train step, 7B decode B=8 (<9 min)
 #
 # The decode parts append to one $OUT/decode_latency.json (+ .md); every row there carries its
 # floors and ratios (ddvla_jax/perf.py).
@@ -169,6 +169,8 @@ case "$PART" in
   profile)  # where the 7B decode's device time goes (ddvla_jax.profiling): its own file, not decode_latency.json
     P="python3 benchmarks/decode_latency.py $C --append --profile-calls 5 --out $OUT/decode_profile.json --md $OUT/decode_profile.md"
     step 230 decode_profile $P --variants dd_cache,ar --batch-sizes 1
+    step 150 train_profile python3 benchmarks/train_throughput.py --configs small --profile-calls 3 \
+      --out "$OUT/train_profile.json" --md "$OUT/train_profile.md"
     step 120 decode_profile_b8 $P --variants dd_cache --batch-sizes 8 ;;
   quant)
     step 230 decode_quant $D --variants dd_cache,ar --batch-sizes 1 --weights native,int8,fp8 ;;

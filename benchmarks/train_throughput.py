@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ddvla_jax import benchmarking as bench, flops as flops_lib, hardware, sharding
+from ddvla_jax import benchmarking as bench, flops as flops_lib, hardware, profiling, sharding
 from ddvla_jax import train_step as ts
 from ddvla_jax.models import llama as llama_lib
 from ddvla_jax.models import vla as vla_lib
@@ -162,6 +162,14 @@ def run_one(name: str, per_device_batch: int, args, mesh, peak) -> dict:
     row["mfu"] = round(flops / (step_ms / 1e3) / (peak * n_dev), 4)
     if xla_flops is not None:
       row["xla_flops_utilization"] = round(xla_flops / (step_ms / 1e3) / peak, 4)
+  if args.profile_calls:
+    box = [state]  # the step donates its state: each traced call takes the previous one's
+
+    def call():
+      box[0] = one(box[0])
+      return box[0].step
+    row["profile"] = profiling.profile(call, (), args.profile_calls)
+    state = box[0]
   del state, exe
   return row
 
@@ -181,9 +189,12 @@ def markdown(report: dict) -> str:
     rows.append([r["config"], f"{r['params'] / 1e6:.0f}M", r["global_batch"], r["remat"], r["step_ms"],
                  r["samples_per_s"], r["model_tflops_per_s_per_device"],
                  None if r["mfu"] is None else f"{100 * r['mfu']:.1f}%", r["xla_over_model"], r["loss"]])
-  return head + "\n\n" + bench.markdown_table(
+  text = head + "\n\n" + bench.markdown_table(
       ["config", "params", "global B", "remat", "step ms", "samples/s", "model TFLOP/s/device", "MFU",
        "XLA/model FLOPs", "loss"], rows)
+  prof = profiling.markdown(report["results"], ["config", "global B", "remat"],
+                            lambda r: (r["config"], r["global_batch"], r["remat"]))
+  return text + ("\n\n" + prof if prof else "")
 
 
 def _seq_lens(report: dict) -> str:
@@ -204,6 +215,9 @@ def parse_args(argv=None):
   ap.add_argument("--fsdp", type=int, default=1, help="fsdp mesh axis size (data axis takes the rest)")
   ap.add_argument("--remat", action="store_true", help="rematerialize every LLM and ViT block")
   ap.add_argument("--scan-layers", action="store_true", help="nn.scan the blocks (faster compile)")
+  ap.add_argument("--profile-calls", type=int, default=0,
+                  help="also trace this many train steps with jax.profiler and add where the device time goes "
+                       "to the row (`profile`: busy / idle ms, kernels per step, by category)")
   ap.add_argument("--seed", type=int, default=0)
   args = ap.parse_args(argv)
   args.configs = bench.parse_list(args.configs, str, "configs")

@@ -158,3 +158,24 @@ def profile(fn: Callable[..., Any], args: Sequence[Any], calls: int = 5, logdir:
         jax.block_until_ready(fn(*args))
       wall_ms = (time.perf_counter() - t0) * 1e3 / calls
     return summarize(read_trace(d), calls, wall_ms, top=top)
+
+
+PROFILE_HEADERS = ("wall ms", "busy ms", "idle ms", "kernels / call", "mean kernel us", "by category")
+
+
+def markdown(rows: Sequence[dict], key_headers: Sequence[str], key: Callable[[dict], Sequence[Any]]) -> str:
+  """A benchmark's "where the device time goes" paragraph and table for its `rows` that carry a
+  `profile` (others are skipped; '' when none does). `key(row)`: the row's identifying columns."""
+  from ddvla_jax import benchmarking as bench
+  prof = [r for r in rows if r.get("profile")]
+  if not prof:
+    return ""
+  p0 = prof[0]["profile"]
+  text = (f"Where the device time goes (`ddvla_jax.profiling`: a `jax.profiler` trace of {p0['calls']} calls per "
+          f"row, {p0['source']} ops): busy = the union of the kernels' intervals, idle = wall - busy (launch and "
+          "host overhead); the largest categories' shares of the summed kernel time.\n\n")
+  return text + bench.markdown_table(
+      list(key_headers) + list(PROFILE_HEADERS),
+      [list(key(r)) + [p.get("wall_ms_per_call"), p["busy_ms_per_call"], p.get("idle_ms_per_call"), p["ops_per_call"],
+                       p["mean_op_us"], ", ".join(f"{c} {100 * v['share']:.0f}%" for c, v in list(p["by_category"].items())[:4])]
+       for r in prof for p in [r["profile"]]])

@@ -99,7 +99,7 @@ def test_decode_latency_tiny_report(tmp_path):
   for r in rows.values():
     p = r["profile"]
     assert p["calls"] == 1 and p["ops_per_call"] > 0 and 0 < p["busy_ms_per_call"] <= p["wall_ms_per_call"], p
-  assert "Where the device time goes" in md and "kernels / chunk" in md
+  assert "Where the device time goes" in md and "kernels / call" in md
 
 
 def test_decode_latency_appends_weight_formats_and_logits_error(tmp_path):
@@ -160,7 +160,7 @@ def test_latency_scripts_have_no_model_code():
 def test_train_throughput_tiny_report(tmp_path):
   out, md = tmp_path / "t.json", tmp_path / "t.md"
   train_throughput.main(["--tiny", "--configs", "small", "--fsdp", "2", "--peak-flops", "1e11", "--steps", "2",
-                         "--out", str(out), "--md", str(md)])
+                         "--profile-calls", "2", "--out", str(out), "--md", str(md)])
   r = json.loads(out.read_text())
   for key in ("device_kind", "jax_version", "date", "mesh", "anchors", "configs", "flops_formula"):
     assert key in r, key
@@ -173,6 +173,10 @@ def test_train_throughput_tiny_report(tmp_path):
     assert _positive(row[key]), (key, row[key])
   assert row["mfu"] < 1.0
   assert row["samples_per_s"] == pytest.approx(row["global_batch"] / row["step_ms"] * 1e3, rel=1e-2)
+  # --profile-calls: two more steps traced (the donated state threaded through them).
+  p = row["profile"]
+  assert p["calls"] == 2 and p["ops_per_call"] > 0 and 0 < p["busy_ms_per_call"] <= p["wall_ms_per_call"], p
+  assert "Where the device time goes" in md.read_text()
   # Random params, K = 256 bins: the loss starts near log(256).
   assert abs(row["loss"] - math.log(256)) < 1.0
   # The analytic model FLOPs and XLA's count of the compiled step agree (XLA adds elementwise work).
