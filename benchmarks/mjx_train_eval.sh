@@ -86,10 +86,13 @@ if [ "${EVAL:-1}" != 0 ]; then
       # shellcheck disable=SC2086
       timeout "$EVAL_TIMEOUT" python3 -m ddvla_jax.eval --workdir="$WD" --suite="$SUITE" --out="$dest" --weights="$w" \
         "${sarg[@]}" ${EVAL_ARGS:-} || { echo "eval exited with $?"
-        # A cut eval leaves its progress (evaluation/mjx.py, partial_results): say what it had.
-        [ -f "$dest/results.partial.json" ] && python3 -c 'import json, sys; p = json.load(open(sys.argv[1])); lo, hi = p["success_rate_bounds"]
+        # A cut eval leaves its progress (evaluation/mjx.py, partial_results): say what it had. SUITE=all
+        # writes one folder per suite (<suite>_step<N>/), so the suite being rolled out when cut holds it.
+        for part in $(find "$dest" -maxdepth 2 -name results.partial.json 2>/dev/null | sort); do
+          python3 -c 'import json, sys; p = json.load(open(sys.argv[1])); lo, hi = p["success_rate_bounds"]
 print("partial: control step %(control_step)s/%(max_steps)s, %(episodes_done)s/%(episodes)s done, %(successes)s succeeded;" % p,
-      "success between %.1f%% and %.1f%% (%s)" % (100 * lo, 100 * hi, sys.argv[1]))' "$dest/results.partial.json"; true; }
+      "success between %.1f%% and %.1f%% (%s)" % (100 * lo, 100 * hi, sys.argv[1]))' "$part"
+        done; true; }
     done
   done
 fi

@@ -764,9 +764,12 @@ def test_mjx_train_eval_default_workdir_names_the_demo_count(tmp_path):
     shutil.rmtree(w, ignore_errors=True)
 
 
-def test_mjx_train_eval_says_what_a_cut_eval_had_finished(tmp_path):
+@pytest.mark.parametrize("suite", ["spatial", "all"])
+def test_mjx_train_eval_says_what_a_cut_eval_had_finished(tmp_path, suite):
   """An eval killed by EVAL_TIMEOUT leaves results.partial.json (evaluation/mjx.py): the script says
-  what it held and goes on (a second eval, the timing file) instead of stopping at the cut."""
+  what it held and goes on (a second eval, the timing file) instead of stopping at the cut. With
+  SUITE=all the file is in the folder of the suite that was rolling out."""
+  sub = "/long_step3000" if suite == "all" else ""
   import subprocess
   import sys
   shim = tmp_path / "bin"
@@ -775,22 +778,22 @@ def test_mjx_train_eval_says_what_a_cut_eval_had_finished(tmp_path):
 case "$1 $2" in
   "-m ddvla_jax.train") wd=$(printf '%s\\n' "$@" | sed -n 's/^--workdir=//p'); mkdir -p "$wd"
     echo '{{"step": 1, "loss": 1.0}}' > "$wd/metrics.jsonl" ;;
-  "-m ddvla_jax.eval") out=$(printf '%s\\n' "$@" | sed -n 's/^--out=//p'); mkdir -p "$out"
+  "-m ddvla_jax.eval") out=$(printf '%s\\n' "$@" | sed -n 's/^--out=//p'); mkdir -p "$out{sub}"
     echo '{{"partial": true, "control_step": 400, "max_steps": 520, "episodes": 500, "episodes_done": 73,
-           "successes": 72, "success_rate_bounds": [0.144, 0.998]}}' > "$out/results.partial.json"; exit 124 ;;
+           "successes": 72, "success_rate_bounds": [0.144, 0.998]}}' > "$out{sub}/results.partial.json"; exit 124 ;;
   "-c "*) exec {sys.executable} "$@" ;;
 esac
 """)
   (shim / "python3").chmod(0o755)
   env = dict(os.environ, PATH=f"{shim}:{os.environ['PATH']}", OUT=str(tmp_path / "out"), WD=str(tmp_path / "wd"),
-             WEIGHTS="ema params")
+             WEIGHTS="ema params", SUITE=suite)
   r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "mjx_train_eval.sh")], cwd=tmp_path, env=env,
                      capture_output=True, text=True, timeout=60)
   assert r.returncode == 0, r.stdout + r.stderr
   lines = [l for l in r.stdout.splitlines() if l.startswith("partial: ")]
   assert len(lines) == 2, r.stdout  # both evals, each its own file
   assert lines[0].startswith("partial: control step 400/520, 73/500 done, 72 succeeded; success between 14.4% "
-                             "and 99.8%") and "eval_spatial_ema/results.partial.json" in lines[0], lines
+                             "and 99.8%") and f"eval_{suite}_ema{sub}/results.partial.json" in lines[0], lines
 
 
 def test_slim_wheel_drops_members_and_their_record_lines(tmp_path):
