@@ -80,6 +80,8 @@ def parse_args(argv=None):
   args = ap.parse_args(argv)
   if not args.out:
     ap.error("--out is required")
+  if args.profile_calls < 0:
+    ap.error(f"--profile-calls must be >= 0; got {args.profile_calls}")
   args.variants = bench.parse_list(args.variants, str, "variants")
   bad = [v for v in args.variants if v not in perf.VARIANTS]
   if bad or not (args.variants or args.logits_error):

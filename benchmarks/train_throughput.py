@@ -168,7 +168,10 @@ def run_one(name: str, per_device_batch: int, args, mesh, peak) -> dict:
     def call():
       box[0] = one(box[0])
       return box[0].step
-    row["profile"] = profiling.profile(call, (), args.profile_calls)
+    try:
+      row["profile"] = profiling.profile(call, (), args.profile_calls)
+    except Exception as e:  # noqa: BLE001  (no profiler on this install: the timing still stands)
+      row["profile_error"] = bench.error_text(e)
     state = box[0]
   del state, exe
   return row
@@ -220,6 +223,8 @@ def parse_args(argv=None):
                        "to the row (`profile`: busy / idle ms, kernels per step, by category)")
   ap.add_argument("--seed", type=int, default=0)
   args = ap.parse_args(argv)
+  if args.profile_calls < 0:
+    ap.error(f"--profile-calls must be >= 0; got {args.profile_calls}")
   args.configs = bench.parse_list(args.configs, str, "configs")
   for c in args.configs:
     if c not in CONFIGS:

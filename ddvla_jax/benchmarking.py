@@ -406,11 +406,14 @@ def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: in
           stats = summarize_ms(time_calls(lambda: policy.infer(obs, rng), repeats=repeats, warmup=1)[0])
         row.update(stats, ms_per_sample=round(stats["ms_median"] / batch, 3), **perf.ratios(stats["ms_median"], row))
         row["tokens"] = tokens[0].tolist()
-        if profile_calls:
-          from ddvla_jax import profiling
-          row["profile"] = profiling.profile(fn, args, profile_calls)
       except Exception as e:  # noqa: BLE001  (e.g. OOM at a large batch: keep the other rows)
         err = e
+      if profile_calls and err is None:
+        from ddvla_jax import profiling
+        try:
+          row["profile"] = profiling.profile(fn, args, profile_calls)
+        except Exception as e:  # noqa: BLE001  (no profiler on this install: the timing still stands)
+          row["profile_error"] = error_text(e)
     if err is not None:
       row["error"] = error_text(err)
     del calls[job], policies[job], policy, fn, args  # free the executable before the next timing

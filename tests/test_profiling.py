@@ -69,3 +69,20 @@ def test_a_trace_without_ops_is_refused():
     profiling.summarize({"traceEvents": [_meta(1, "/host:CPU")]}, calls=1)
   with pytest.raises(ValueError, match="calls must be"):
     profiling.summarize(_gpu_trace(), calls=0)
+
+
+def test_a_failing_profiler_keeps_the_row_timed(monkeypatch):
+  """measure_variants with profile_calls: a profiler that cannot run leaves `profile_error` beside
+  the timing, not an `error` row (the measurement itself stands)."""
+  from ddvla_jax import benchmarking
+  from ddvla_jax.models import vla as vla_lib
+  cfg = vla_lib.preset("tiny")
+  params = benchmarking.random_vla_params(cfg, 0)
+
+  def broken(*a, **k):
+    raise RuntimeError("no CUPTI here")
+  monkeypatch.setattr(profiling, "profile", broken)
+  (row,) = benchmarking.measure_variants(cfg, params, ["dd_cache"], 1, 2, repeats=1, warmup=0, bandwidth=1e11,
+                                         peak=1e12, end_to_end=False, profile_calls=1, log=lambda m: None)
+  assert "error" not in row and row["ms_median"] > 0 and "no CUPTI here" in row["profile_error"]
+  assert "profile" not in row
