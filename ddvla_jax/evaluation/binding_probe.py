@@ -169,8 +169,7 @@ def run(cfg, out: str, steps: int = 600, batch_size: int = 64, lr: float = 3e-4,
                   f"{rows[-1]['train_batch_accuracy']:.1%}, test accuracy {test_acc:.1%}")
   if bar is not None:
     bar.close()
-  result = dict(header, rows=rows, complete=True, train_s=round(time.time() - t1, 1))
-  _write(out, result)
+  result = json.loads(open(os.path.join(out, "binding_probe.json")).read())  # the last evaluation's write
   figure(result, os.path.join(out, "binding_probe.png"))
   return result
 
