@@ -18,6 +18,7 @@
 #   bash benchmarks/gpu_suite.sh policy      # Policy.infer end to end at openvla_7b shapes, 2 views, B=1 (<4 min)
 #   bash benchmarks/gpu_suite.sh train       # train throughput + MFU (small) (<3 min)
 #   bash benchmarks/gpu_suite.sh expert      # expert table, all 50 inits of all 40 tasks
+#   bash benchmarks/gpu_suite.sh probe       # object binding probe, small at 128 px, 2000 steps (PROBE_STEPS, PROBE_LR; ~3-5 min)
 #   bash benchmarks/gpu_suite.sh profile     # traced: 7B decode B=1 (diffusion, AR), small's train step, 7B decode B=8 (<9 min)
 #
 # The decode parts append to one $OUT/decode_latency.json (+ .md); every row there carries its
@@ -27,8 +28,8 @@
 # Every step has its own timeout and every benchmark writes its rows as it
 # goes, so a part cut short keeps what it measured.
 set -u
-PART=${1:?usage: gpu_suite.sh env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile}
-case "$PART" in env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile) ;; *) echo "unknown part $PART (env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile)"; exit 2 ;; esac
+PART=${1:?usage: gpu_suite.sh env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile|probe}
+case "$PART" in env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile|probe) ;; *) echo "unknown part $PART (env|train_eval|latency|decode|decode_batch|decode_extra|quant|quant_operand|quant_logits|policy|train|expert|profile|probe)"; exit 2 ;; esac
 OUT=${OUT:-/tmp/gpu_out}; mkdir -p "$OUT"
 # The device returns at most 8 files of $OUT (16 MiB each): with BUNDLE=1 (default) the parts
 # write to a /tmp/gpu_raw.* dir and, after every step, everything is packed into $OUT/results.tgz
@@ -184,6 +185,9 @@ case "$PART" in
   train)
     step 150 train python3 benchmarks/train_throughput.py --configs small \
       --out "$OUT/train_throughput.json" --md "$OUT/train_throughput.md" ;;
+  probe)  # the object binding probe (ddvla_jax/evaluation/binding_probe.py) at CONFIG's size, default small / 128 px
+    step 330 binding_probe python3 -m ddvla_jax.evaluation.binding_probe --config=configs/mjx.py:"${CONFIG:-small}" \
+      --out="$OUT/probe" --steps="${PROBE_STEPS:-2000}" --lr="${PROBE_LR:-1e-3}" --eval_every=100 ;;
   expert)
     for s in long goal spatial object; do
       step 140 "expert_$s" python3 -m ddvla_jax.envs.expert_eval --suites=$s --inits=50 --out="$OUT/expert_success.json"

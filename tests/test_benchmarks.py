@@ -448,6 +448,17 @@ def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
     assert all("--append" in c and "decode_latency.json" in c for c in calls if "decode_latency" in c), part
     assert all("--compile-cache" in c for c in calls if "latency" in c), part
     (tmp_path / "calls.txt").unlink()
+  # profile: the decode and train benchmarks traced, into their own reports (not decode_latency.json).
+  r, calls = _gpu_suite("profile", tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert [c.split()[0] for c in calls] == ["benchmarks/decode_latency.py", "benchmarks/train_throughput.py",
+                                           "benchmarks/decode_latency.py"]
+  assert all("--profile-calls" in c for c in calls) and "decode_profile.json" in calls[0] and "--batch-sizes 8" in calls[2]
+  (tmp_path / "calls.txt").unlink()
+  r, calls = _gpu_suite("probe", tmp_path, PROBE_STEPS="300")
+  assert r.returncode == 0 and len(calls) == 1, r.stderr
+  assert "-m ddvla_jax.evaluation.binding_probe --config=configs/mjx.py:small" in calls[0] and "--steps=300" in calls[0]
+  (tmp_path / "calls.txt").unlink()
   r, calls = _gpu_suite("env", tmp_path)
   assert [c.split()[0] for c in calls] == ["benchmarks/env_throughput.py"] * 3
   assert "--env-render on" in calls[0] and "--env-render off" in calls[1] and "--mode render" in calls[2]
