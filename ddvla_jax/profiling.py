@@ -53,11 +53,16 @@ def _names(events: Sequence[dict], kind: str) -> Dict[Any, str]:
   return {key(e): e.get("args", {}).get("name", "") for e in events if e.get("ph") == "M" and e.get("name") == kind}
 
 
+def _device_pids(events: Sequence[dict]) -> set:
+  """The pids of the accelerator processes (`/device:GPU:0`, `/device:TPU:0`, ...; not `/device:CPU`)."""
+  return {pid for pid, n in _names(events, "process_name").items()
+          if n.startswith("/device:") and "CPU" not in n.upper()}
+
+
 def op_source(trace: dict) -> str:
   """'device' when the trace has an accelerator process (its kernels are the ops), else 'host'
   (a CPU run, or an accelerator trace without device activity, e.g. CUPTI missing: say so)."""
-  procs = _names(trace.get("traceEvents", []), "process_name")
-  return "device" if any(n.startswith("/device:") and "CPU" not in n.upper() for n in procs.values()) else "host"
+  return "device" if _device_pids(trace.get("traceEvents", [])) else "host"
 
 
 def op_events(trace: dict) -> List[dict]:
@@ -68,8 +73,7 @@ def op_events(trace: dict) -> List[dict]:
   - a CPU-only trace: the host events that carry an `hlo_op`, but not the control-flow thunks
     (`while`, `conditional`), whose spans contain their bodies' ops."""
   events = trace.get("traceEvents", [])
-  procs = _names(events, "process_name")
-  device = {pid for pid, n in procs.items() if n.startswith("/device:") and "CPU" not in n.upper()}
+  device = _device_pids(events)
   if device:
     threads = {k: n for k, n in _names(events, "thread_name").items() if k[0] in device}
     keep = ({k for k, n in threads.items() if n.startswith("Stream")}
@@ -84,14 +88,10 @@ def op_events(trace: dict) -> List[dict]:
 
 def busy_us(events: Sequence[dict]) -> float:
   """Microseconds covered by the union of the events' [ts, ts + dur) intervals."""
-  total, end = 0.0, None
+  total, end = 0.0, float("-inf")
   for s, d in sorted((float(e["ts"]), float(e["dur"])) for e in events):
-    if end is None or s >= end:
-      total += d
-      end = s + d
-    elif s + d > end:
-      total += s + d - end
-      end = s + d
+    total += max(s + d - max(s, end), 0.0)   # only the part past what earlier intervals covered
+    end = max(end, s + d)
   return total
 
 

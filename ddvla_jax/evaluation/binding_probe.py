@@ -80,6 +80,8 @@ def run(cfg, out: str, steps: int = 600, batch_size: int = 64, lr: float = 3e-4,
   import optax
   from ddvla_jax import text
   from ddvla_jax.models import vla as vla_lib
+  if steps < 1:
+    raise ValueError(f"steps must be >= 1 (the last step is evaluated and written); got {steps}")
   suite = cfg.data.suite
   base = vla_lib.preset(cfg.model.preset)
   t0 = time.time()
@@ -163,13 +165,13 @@ def run(cfg, out: str, steps: int = 600, batch_size: int = 64, lr: float = 3e-4,
                    "test_accuracy": test_acc, "test_accuracy_per_task": per_task, "test_predicted_spots": counts})
       recent = []
       # Written at every evaluation, not only at the end: a probe cut by a job's time limit keeps its rows.
-      _write(out, dict(header, rows=rows, complete=s == steps, train_s=round(time.time() - t1, 1)))
+      result = dict(header, rows=rows, complete=s == steps, train_s=round(time.time() - t1, 1))
+      _write(out, result)
       if bar is not None:
         bar.write(f"step {s}: train loss {rows[-1]['train_loss']:.3f}, train batch accuracy "
                   f"{rows[-1]['train_batch_accuracy']:.1%}, test accuracy {test_acc:.1%}")
   if bar is not None:
     bar.close()
-  result = json.loads(open(os.path.join(out, "binding_probe.json")).read())  # the last evaluation's write
   figure(result, os.path.join(out, "binding_probe.png"))
   return result
 
