@@ -63,3 +63,19 @@ def test_the_probe_learns_a_spot_that_the_instruction_alone_decides(monkeypatch,
   # The first evaluation is on disk before training goes on, marked incomplete.
   assert [len(w["rows"]) for w in written][:1] == [1] and not written[0]["complete"]
   assert written[0]["rows"][0]["step"] == 40 and saved["complete"]
+
+
+def test_train_tables_picks_the_demo_tables_the_probe_trains_on(monkeypatch, tmp_path, object_scenes):
+  """--train_tables=N trains on the first N init tables that demos draw from (generate.table_seeds), and
+  tests on the eval tables (seed 0) whatever N is."""
+  seen = []
+
+  def fake(suite, seed, image_size, batch=100):
+    seen.append(seed)
+    return dict(object_scenes, images=np.zeros((500,) + object_scenes["images"].shape[1:2] + (image_size, image_size, 3), np.uint8))
+
+  monkeypatch.setattr(binding_probe, "scenes", fake)
+  res = binding_probe.run(_tiny_cfg(), str(tmp_path), steps=1, batch_size=8, progress=False, train_tables=3)
+  assert seen == [(1, 7920, 15839), 0] and res["train_seeds"] == [1, 7920, 15839]
+  with pytest.raises(ValueError, match="train_tables"):
+    binding_probe.run(_tiny_cfg(), str(tmp_path), steps=1, train_tables=0, progress=False)

@@ -78,6 +78,11 @@ def _iter_episodes(suite, episodes_per_task, rng_seed, image_size, perturbation=
 
 
 SEED_STRIDE = 7919   # init seed of the k-th table of 50 inits beyond the first: rng_seed + SEED_STRIDE * k
+
+
+def table_seeds(rng_seed: int, n_tables: int) -> tuple:
+  """Init-table seeds of the first `n_tables` tables of 50 inits that demos seeded `rng_seed` draw from."""
+  return tuple(rng_seed + SEED_STRIDE * k for k in range(n_tables))
 # Recorded frame bytes per expert batch (the host holds about twice this while a batch is cut into episodes).
 # On a GPU one control step costs about the same at 50 envs as at 500 (env_throughput: 4822 steps/s at
 # B = 64, 24101 at B = 512, H100), so a suite's tasks share batches; on a CPU the cost is per env, and the
@@ -116,7 +121,7 @@ def _iter_suite_episodes(suite, episodes_per_task, rng_seed, image_size, perturb
   from ddvla_jax.envs import suite as suite_lib
   from ddvla_jax.envs.tasks import NUM_INITS
   n_tables = -(-episodes_per_task // NUM_INITS)
-  seeds = tuple(rng_seed + SEED_STRIDE * k for k in range(n_tables))
+  seeds = table_seeds(rng_seed, n_tables)
   env = suite_lib.make_env(suite, perturbation, image_size=image_size, seed=seeds[0] if n_tables == 1 else seeds)
   expert = expert_lib.Expert(env)
   backend = jax.default_backend()

@@ -9,7 +9,8 @@ tokens of each chunk. This probe gives the same network a direct loss for it: th
 (random init, as `train` builds it from the config) plus a linear head on the mean hidden state of an
 all-[MASK] action block (what the decoder's first step reads), trained with cross-entropy to say which
 of the four box spots (`tasks.OBJ_SPOTS`) holds the named item, from the first frame of each
-(task, init). Train: the demo tables (init seeds 1 and 7920, 1000 scenes); test: the eval tables
+(task, init). Train: the demo tables (init seeds 1 and 7920, 1000 scenes; `--train_tables=N`: the first N
+tables that demos draw from, 500 N scenes, the scenes of 50 N demos per task); test: the eval tables
 (seed 0, 500 scenes). Chance is 25% (the majority spot's share is reported beside it).
 
 A probe that learns this says the towers and the backbone can bind the name, so an auxiliary loss of
@@ -26,7 +27,8 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-TRAIN_SEEDS = (1, 7920)   # the demo tables of 100 demos per task (train._demo_seed, generate.SEED_STRIDE)
+DEMO_SEED = 1             # the demo tables' first seed (train._demo_seed); the k-th: generate.table_seeds
+TRAIN_TABLES = 2          # tables of 50 inits per task: the scenes of 100 demos per task
 TEST_SEED = 0             # the eval tables
 
 
@@ -72,20 +74,25 @@ def only_tasks(d: Dict[str, np.ndarray], tasks) -> Dict[str, np.ndarray]:
 
 
 def run(cfg, out: str, steps: int = 600, batch_size: int = 64, lr: float = 3e-4, eval_every: int = 100,
-        seed: int = 0, progress: bool = True, tasks=None) -> dict:
+        seed: int = 0, progress: bool = True, tasks=None, train_tables: int = TRAIN_TABLES) -> dict:
   """Trains and tests the probe (module docstring); `tasks`: task ids to keep (one task: one item, one
-  instruction, so the probe asks only whether the towers find that item's colours). Returns the result dict."""
+  instruction, so the probe asks only whether the towers find that item's colours); `train_tables`: init
+  tables of 50 scenes per task to train on (more: does more data bind the names?). Returns the result dict."""
   import jax
   import jax.numpy as jnp
   import optax
   from ddvla_jax import text
   from ddvla_jax.models import vla as vla_lib
+  from ddvla_jax.envs import generate
   if steps < 1:
     raise ValueError(f"steps must be >= 1 (the last step is evaluated and written); got {steps}")
+  if train_tables < 1:
+    raise ValueError(f"train_tables must be >= 1 (tables of 50 inits per task to train on); got {train_tables}")
+  train_seeds = generate.table_seeds(DEMO_SEED, train_tables)
   suite = cfg.data.suite
   base = vla_lib.preset(cfg.model.preset)
   t0 = time.time()
-  train = only_tasks(scenes(suite, TRAIN_SEEDS, base.image_size), tasks)
+  train = only_tasks(scenes(suite, train_seeds, base.image_size), tasks)
   test = only_tasks(scenes(suite, TEST_SEED, base.image_size), tasks)
   t_scenes = time.time() - t0
   instructions = sorted(set(train["instruction"].tolist()))
@@ -116,7 +123,7 @@ def run(cfg, out: str, steps: int = 600, batch_size: int = 64, lr: float = 3e-4,
     lg = logits_fn(params, batch)
     return optax.softmax_cross_entropy_with_integer_labels(lg, labels).mean(), lg
 
-  opt = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, lr, min(50, steps // 10 + 1), steps, lr / 10),
+  opt = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, lr, min(50, steps // 10), steps, lr / 10),
                     weight_decay=0.01)
   opt_state = opt.init(params)
 
@@ -138,7 +145,7 @@ def run(cfg, out: str, steps: int = 600, batch_size: int = 64, lr: float = 3e-4,
   header = {"suite": suite, "preset": cfg.model.preset, "image_size": mc.image_size, "num_views": v,
             "attention": mc.attention, "steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed,
             "train_scenes": int(len(train["spot"])), "test_scenes": int(len(test["spot"])),
-            "train_seeds": list(TRAIN_SEEDS), "test_seed": TEST_SEED,
+            "train_seeds": list(train_seeds), "test_seed": TEST_SEED,
             "tasks": sorted(int(t) for t in np.unique(train["task"])),
             "chance": 0.25, "test_majority_spot_share": float(np.bincount(test["spot"], minlength=4).max() / len(test["spot"])),
             "scenes_s": round(t_scenes, 1),
@@ -206,7 +213,8 @@ def main(argv):
   FLAGS = flags.FLAGS
   del argv
   res = run(FLAGS.config, FLAGS.out, steps=FLAGS.steps, batch_size=FLAGS.batch_size, lr=FLAGS.lr,
-            eval_every=FLAGS.eval_every, seed=FLAGS.seed, tasks=[int(t) for t in FLAGS.tasks])
+            eval_every=FLAGS.eval_every, seed=FLAGS.seed, tasks=[int(t) for t in FLAGS.tasks],
+            train_tables=FLAGS.train_tables)
   last = res["rows"][-1]
   print(f"binding probe ({res['preset']}, {res['device']}): test accuracy {last['test_accuracy']:.1%} after "
         f"{res['steps']} steps (chance 25%, majority spot {res['test_majority_spot_share']:.1%}); "
@@ -223,6 +231,7 @@ if __name__ == "__main__":
   flags.DEFINE_integer("eval_every", 100, "steps between test evaluations")
   flags.DEFINE_integer("seed", 0, "init and batch-order seed")
   flags.DEFINE_list("tasks", [], "task ids to keep (default all ten)")
+  flags.DEFINE_integer("train_tables", TRAIN_TABLES, "init tables of 50 scenes per task to train on (the demos' first N)")
   flags.mark_flag_as_required("config")
 
   def _main(argv):
