@@ -18,7 +18,7 @@
 #   bash benchmarks/gpu_suite.sh policy      # Policy.infer end to end at openvla_7b shapes, 2 views, B=1 (<4 min)
 #   bash benchmarks/gpu_suite.sh train       # train throughput + MFU (small) (<3 min)
 #   bash benchmarks/gpu_suite.sh expert      # expert table, all 50 inits of all 40 tasks
-#   bash benchmarks/gpu_suite.sh probe       # object binding probe, small at 128 px, 2000 steps (PROBE_STEPS, PROBE_LR; ~3-5 min)
+#   bash benchmarks/gpu_suite.sh probe       # object binding probe, small at 128 px, 2000 steps (PROBE_STEPS, PROBE_LR, PROBE_ARGS; ~3-5 min)
 #   bash benchmarks/gpu_suite.sh profile     # traced: 7B decode B=1 (diffusion, AR), small's train step, 7B decode B=8 (<9 min)
 #
 # The decode parts append to one $OUT/decode_latency.json (+ .md); every row there carries its
@@ -187,7 +187,7 @@ case "$PART" in
       --out "$OUT/train_throughput.json" --md "$OUT/train_throughput.md" ;;
   probe)  # the object binding probe (ddvla_jax/evaluation/binding_probe.py) at CONFIG's size, default small / 128 px
     step 330 binding_probe python3 -m ddvla_jax.evaluation.binding_probe --config=configs/mjx.py:"${CONFIG:-small}" \
-      --out="$OUT/probe" --steps="${PROBE_STEPS:-2000}" --lr="${PROBE_LR:-1e-3}" --eval_every=100 ;;
+      --out="$OUT/probe" --steps="${PROBE_STEPS:-2000}" --lr="${PROBE_LR:-1e-3}" --eval_every=100 ${PROBE_ARGS:-} ;;
   expert)
     for s in long goal spatial object; do
       step 140 "expert_$s" python3 -m ddvla_jax.envs.expert_eval --suites=$s --inits=50 --out="$OUT/expert_success.json"

@@ -455,9 +455,10 @@ def test_gpu_suite_parts_run_their_benchmarks(tmp_path):
                                            "benchmarks/decode_latency.py"]
   assert all("--profile-calls" in c for c in calls) and "decode_profile.json" in calls[0] and "--batch-sizes 8" in calls[2]
   (tmp_path / "calls.txt").unlink()
-  r, calls = _gpu_suite("probe", tmp_path, PROBE_STEPS="300")
+  r, calls = _gpu_suite("probe", tmp_path, PROBE_STEPS="300", PROBE_ARGS="--train_tables=20")
   assert r.returncode == 0 and len(calls) == 1, r.stderr
   assert "-m ddvla_jax.evaluation.binding_probe --config=configs/mjx.py:small" in calls[0] and "--steps=300" in calls[0]
+  assert calls[0].rstrip().endswith("--train_tables=20")
   (tmp_path / "calls.txt").unlink()
   r, calls = _gpu_suite("env", tmp_path)
   assert [c.split()[0] for c in calls] == ["benchmarks/env_throughput.py"] * 3
