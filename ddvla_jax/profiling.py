@@ -31,8 +31,11 @@ import jax
 # wins, so attention (often a custom call that also contains "gemm") is tested before matmul.
 CATEGORIES = (
     ("attention", ("fmha", "flash", "attention", "cudnn")),
-    ("matmul", ("gemm", "matmul", "dot", "cublas", "xmma", "cutlass", "wgmma")),
-    ("copy", ("memcpy", "memset", "copy", "transpose", "dynamic-update-slice", "dynamic_update_slice")),
+    # nvjet_sm90_*: cuBLASLt's Hopper GEMM kernels (the H100 trace of 2026-12-25 named a quarter of the
+    # 7B decode's kernel time so, filed under 'other' before this rule).
+    ("matmul", ("gemm", "matmul", "dot", "cublas", "xmma", "cutlass", "wgmma", "nvjet")),
+    ("copy", ("memcpy", "memset", "copy", "transpose", "dynamic-update-slice", "dynamic_update_slice",
+              "concatenate")),
     ("reduction", ("reduce", "reduction", "softmax", "argmax", "sort", "topk", "top_k")),
     ("fusion", ("fusion", "loop_", "elementwise")),
 )

@@ -51,6 +51,10 @@ def test_category_rules():
   assert profiling.category("input_reduce_fusion", "reduce.3") == "reduction"
   assert profiling.category("loop_multiply_fusion", "") == "fusion"
   assert profiling.category("rng_bit_generator", "") == "other"
+  # Kernel names from an H100 trace of the 7B decode (command buffers hide the HLO op's name).
+  assert profiling.category("nvjet_sm90_tst_128x160_64x5_2x1_v_bz_NNT", "command_buffer_889") == "matmul"
+  assert profiling.category("wrapped_concatenate_31", "command_buffer_889") == "copy"
+  assert profiling.category("input_concatenate_fusion", "command_buffer_889") == "copy"
 
 
 def test_profile_of_a_real_cpu_call():
