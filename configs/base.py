@@ -116,6 +116,10 @@ def get_config(arg: str, source: str) -> ml_collections.ConfigDict:
   # K-bin heads (diffusion, parallel, ar): > 0 trains on HL-Gauss soft targets of this width in bins
   # (ActionTokenizer.soft_targets; gripper dims stay one-hot); 0 is the one-hot cross-entropy.
   c.objective.label_sigma = 0.0
+  # > 0: a target head reads the prompt's last token and learns where the gripper will next close (squared
+  # error on the normalized state's x, y, z, times this weight): the object suite's item binding as a
+  # direct loss (benchmarks/results/binding_probe_object_h100/). 0: no head, the network as before.
+  c.objective.target_loss_weight = 0.0
   c.objective.loss_on_padded_actions = True
   if objective == "fast":  # the FAST paper's recipe (ddvla_jax/fast.py)
     c.objective.fast_vocab_size = 1024

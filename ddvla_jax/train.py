@@ -302,6 +302,8 @@ def build_model_config(cfg, text_tokenizer, instructions, codec=None) -> vla_lib
   return base.replace(llm=llm, vision=vision, num_views=m.num_views, horizon=m.horizon,
                       proprio_dim=_proprio_dim(m, base.action_dim), prev_action=_prev_action(m),
                       film=m.film,
+                      # the head the objective's target loss trains (off: no head, the config as before)
+                      target_head=float(cfg.objective.get("target_loss_weight", 0.0)) > 0,
                       attention=ts.model_attention(cfg.objective.objective, m.attention),
                       max_prompt_len=prompt_length(cfg, text_tokenizer, instructions),
                       bos_id=base.bos_id if text_tokenizer.bos_id is None else int(text_tokenizer.bos_id),
@@ -345,14 +347,17 @@ def _tokenizer_diff(fresh, template: str, instructions):
 
 
 def _device_batch(batch: Dict[str, np.ndarray], prompt_ids, prompt_valid, num_views: int,
-                  codec) -> Dict[str, np.ndarray]:
+                  codec, target: bool = False) -> Dict[str, np.ndarray]:
+  """The pipeline's batch as the train step takes it (`train_startup.batch_spec`); `target`: with the
+  grasp target and its mask (a model with the target head), else without (the step's inputs as before)."""
   idx = batch["instruction_ids"]
   b = idx.shape[0]
   images = batch["images"][:, :num_views]
+  extra = {"target": batch["target"], "target_valid": batch["target_valid"]} if target else {}
   return {"images": images, "view_valid": np.ones((b, images.shape[1]), bool), "proprio": batch["proprio"],
           "prompt_ids": prompt_ids[idx], "prompt_valid": prompt_valid[idx], "actions": batch["actions"],
           "action_pad_mask": batch["action_pad_mask"], "action_label_mask": batch["action_label_mask"],
-          **codec.host_targets(batch["actions"])}
+          **codec.host_targets(batch["actions"]), **extra}
 
 
 # --------------------------------------------------------------------- train
@@ -605,7 +610,8 @@ def train(cfg: ml_collections.ConfigDict, workdir: str, max_steps: Optional[int]
 
   try:
     for step in range(step0, total):
-      host = _device_batch(next(iterator), prompt_ids, prompt_valid, model_config.num_views, action_tok)
+      host = _device_batch(next(iterator), prompt_ids, prompt_valid, model_config.num_views, action_tok,
+                           target=model_config.target_head)
       batch = sharding.shard_batch(host, mesh)
       step_rng = jax.random.fold_in(rng, step)
       if augment_fn is not None:

@@ -20,7 +20,7 @@ from typing import Any, Callable, Dict, Optional
 import jax
 import numpy as np
 
-from ddvla_jax.data.spec import ACTION_DIM, STATE_DIM
+from ddvla_jax.data.spec import ACTION_DIM, STATE_DIM, TARGET_DIM
 
 
 class EarlyBuild:
@@ -69,8 +69,8 @@ def batch_spec(batch_size: int, model_config, codec) -> Dict[str, jax.ShapeDtype
 
     images [B, V, S, S, 3] uint8, view_valid [B, V] bool, proprio [B, 8 (15 with prev_action)] float32,
     prompt_ids [B, P] int32, prompt_valid [B, P] bool, actions [B, H, 7] float32,
-    action_pad_mask [B, H] bool, action_label_mask [B, H] bool, and the codec's host targets (none for
-    the K-bin codec).
+    action_pad_mask [B, H] bool, action_label_mask [B, H] bool, the codec's host targets (none for
+    the K-bin codec), and with the model's target head target [B, 3] float32, target_valid [B] bool.
   """
   b, v, h, p = batch_size, model_config.num_views, model_config.horizon, model_config.max_prompt_len
   s = model_config.image_size
@@ -79,6 +79,8 @@ def batch_spec(batch_size: int, model_config, codec) -> Dict[str, jax.ShapeDtype
           "proprio": ((b, model_config.proprio_dim or STATE_DIM), np.float32), "prompt_ids": ((b, p), np.int32),
           "prompt_valid": ((b, p), np.bool_), "actions": ((b, h, ACTION_DIM), np.float32),
           "action_pad_mask": ((b, h), np.bool_), "action_label_mask": ((b, h), np.bool_)}
+  if getattr(model_config, "target_head", False):
+    spec.update(target=((b, TARGET_DIM), np.float32), target_valid=((b,), np.bool_))
   out = {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype) in spec.items()}
   for k, x in codec.host_targets(np.zeros((b, h, ACTION_DIM), np.float32)).items():
     out[k] = jax.ShapeDtypeStruct(x.shape, x.dtype)

@@ -27,6 +27,10 @@ losses never look at which codec a head uses.
 positions that were left unmasked, so the probability that re-masking reads
 for committed tokens is trained. `label_sigma` (default 0: one-hot) trains the K-bin heads on
 HL-Gauss targets (`ActionTokenizer.soft_targets`), so a near bin costs less than a far one.
+`target_loss_weight` (default 0: off) adds the squared error of the model's target head
+(`VLAConfig.target_head`) against the batch's `target`, where the gripper next closes, on the
+samples whose `target_valid` is True: a direct signal for binding the instruction's item to what the
+cameras see, which the action loss gives only through the approach tokens (`evaluation.binding_probe`).
 """
 from __future__ import annotations
 
@@ -57,6 +61,7 @@ class ObjectiveConfig:
   fast_scale: float = 10.0
   fast_max_len: int = 0
   label_sigma: float = 0.0             # K-bin heads: HL-Gauss target width in bins (0: one-hot CE)
+  target_loss_weight: float = 0.0      # > 0: the target head's squared error, times this, joins the loss
 
   def __post_init__(self):
     if self.objective not in OBJECTIVES:
@@ -67,6 +72,8 @@ class ObjectiveConfig:
       raise ValueError(f"unmasked_loss_weight must be >= 0; got {self.unmasked_loss_weight}")
     if self.label_sigma < 0:
       raise ValueError(f"label_sigma must be >= 0; got {self.label_sigma}")
+    if self.target_loss_weight < 0:
+      raise ValueError(f"target_loss_weight must be >= 0; got {self.target_loss_weight}")
     if self.label_sigma > 0 and codec_for_objective(self.objective) != "bins":
       raise ValueError(f"label_sigma={self.label_sigma} smooths K-bin targets; objective={self.objective!r} "
                        f"has {codec_for_objective(self.objective)!r} targets")
@@ -329,15 +336,15 @@ def token_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveC
     # (Labels are valid on a prefix of the chunk, so AR teacher forcing never sees an invalid one.)
     keep = jnp.repeat(batch["action_label_mask"], tokenizer.action_dim, axis=1)
     inputs = jnp.where(keep, inputs, tokenizer.mask_id)
-  logits = apply_fn(params, batch, inputs)
+  logits, target_term, target_metrics = _apply(apply_fn, params, batch, inputs, cfg)
   soft = tokenizer.soft_targets(batch["actions"], cfg.label_sigma) if cfg.label_sigma > 0 else None  # K-bin only
   loss, acc = masked_cross_entropy(logits, tokens, loss_mask, weights, soft)
-  total = loss
+  total = loss + target_term
   if cfg.unmasked_loss_weight > 0 and decoder_for_objective(cfg.objective) == "diffusion":
     unmasked, _ = masked_cross_entropy(logits, tokens, ~loss_mask, weights, soft)
-    total = loss + cfg.unmasked_loss_weight * unmasked
+    total = total + cfg.unmasked_loss_weight * unmasked
   metrics = {"loss": loss, "masked_token_accuracy": acc,
-             "mask_ratio": loss_mask.astype(jnp.float32).mean()}
+             "mask_ratio": loss_mask.astype(jnp.float32).mean(), **target_metrics}
   return total, metrics
 
 
@@ -349,11 +356,25 @@ def flow_loss(params, apply_fn: ApplyFn, batch, rng, tokenizer, cfg: ObjectiveCo
   t = 0.001 + 0.999 * jax.random.beta(rng_t, *FLOW_T_BETA, (b,), jnp.float32)   # [B]
   noise = jax.random.normal(rng_n, actions.shape, jnp.float32)
   x_t = t[:, None, None] * noise + (1.0 - t[:, None, None]) * actions
-  velocity = apply_fn(params, batch, x_t, time=t)                               # [B, H, D]
+  velocity, target_term, target_metrics = _apply(apply_fn, params, batch, x_t, cfg, time=t)  # [B, H, D]
   err = jnp.mean(jnp.square(velocity - (noise - actions)), axis=-1)            # [B, H]
   w = jnp.ones_like(err) if weights is None else weights
   loss = (err * w).sum() / jnp.maximum(w.sum(), 1.0)
-  return loss, {"loss": loss, "flow_time": t.mean()}
+  return loss + target_term, {"loss": loss, "flow_time": t.mean(), **target_metrics}
+
+
+def _apply(apply_fn: ApplyFn, params, batch, inputs, cfg: ObjectiveConfig, time=None):
+  """`apply_fn`'s output, the weighted target-head loss to add (0.0 when `target_loss_weight` is 0) and
+  its metrics: target_loss, the mean squared error over the samples with a grasp ahead, and
+  target_valid, their share of the batch."""
+  kw = {} if time is None else {"time": time}
+  if cfg.target_loss_weight <= 0:
+    return apply_fn(params, batch, inputs, **kw), 0.0, {}
+  out, pred = apply_fn(params, batch, inputs, with_target=True, **kw)       # pred [B, 3] float32
+  err = jnp.sum(jnp.square(pred - batch["target"].astype(jnp.float32)), axis=-1)    # [B]
+  w = batch["target_valid"].astype(jnp.float32)
+  mse = (err * w).sum() / jnp.maximum(w.sum(), 1.0)
+  return out, cfg.target_loss_weight * mse, {"target_loss": mse, "target_valid": w.mean()}
 
 
 # objective -> loss; the heads' decoder and codec are policy_spec.HEADS.
@@ -436,8 +457,12 @@ def make_train_step(apply_fn: ApplyFn, tokenizer: ActionTokenizer, cfg: Objectiv
 
 def vla_apply_fn(model) -> ApplyFn:
   """Adapts a `models.vla.VLA` module to the `apply_fn` signature above (the
-  attention mask is the one `model.config.attention` names)."""
-  def apply(params, batch, action_inputs, time=None):
+  attention mask is the one `model.config.attention` names); `with_target=True` also returns the
+  target head's [B, 3] (`VLA.action_and_target`)."""
+  from ddvla_jax.models import vla as vla_lib
+
+  def apply(params, batch, action_inputs, time=None, with_target=False):
     return model.apply({"params": params}, batch["images"], batch["view_valid"], batch["proprio"],
-                       batch["prompt_ids"], batch["prompt_valid"], action_inputs, time=time)
+                       batch["prompt_ids"], batch["prompt_valid"], action_inputs, time=time,
+                       method=vla_lib.VLA.action_and_target if with_target else None)
   return apply

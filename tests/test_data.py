@@ -358,6 +358,34 @@ def test_labels_after_a_noised_executed_step_are_masked_out_of_the_window():
     pipeline.WindowDataset([dict(ep, action_noised=noised[:5])], horizon=3)
 
 
+def test_each_sample_carries_the_gripper_position_of_the_next_grasp():
+  """`target`: the normalized state's first 3 dims at the next kept step whose gripper command closes
+  after an open one (this step included); none after the last grasp (target_valid False, zeros)."""
+  t = 9
+  grip = np.array([-1, -1, 1, 1, -1, -1, 1, -1, -1], np.float32)   # grasps begin at steps 2 and 6
+  acts = np.zeros((t, 7), np.float32)
+  acts[:, 0], acts[:, 6] = 0.1, grip
+  state = np.random.default_rng(0).normal(size=(t, 8)).astype(np.float32)
+  ep = {"image": np.zeros((t, 8, 8, 3), np.uint8), "wrist_image": np.zeros((t, 8, 8, 3), np.uint8),
+        "state": state, "action": acts, "language_instruction": "x"}
+  ds = pipeline.WindowDataset([ep], horizon=2)
+  norm = ds.proprio_normalizer(state)
+  want = {0: 2, 1: 2, 2: 2, 3: 6, 5: 6, 6: 6}
+  for pos, at in want.items():
+    np.testing.assert_allclose(ds[pos]["target"], norm[at, :3], rtol=1e-6, err_msg=f"pos {pos}")
+    assert ds[pos]["target_valid"]
+  for pos in (7, 8):
+    assert not ds[pos]["target_valid"] and not ds[pos]["target"].any()
+  # An episode that starts closed grasps at its first step (then holds: no grasp ahead); one that never
+  # closes has no target.
+  target, valid = pipeline.next_grasp(np.ones((3, 7), np.float32), norm[:3])
+  np.testing.assert_allclose(target[0], norm[0, :3])
+  np.testing.assert_array_equal(valid, [True, False, False])
+  assert not pipeline.next_grasp(-np.ones((3, 7), np.float32), norm[:3])[1].any()
+  batch = next(iter(pipeline.DataIterator(ds, batch_size=4, seed=0)))
+  assert batch["target"].shape == (4, 3) and batch["target"].dtype == np.float32 and batch["target_valid"].dtype == bool
+
+
 # ------------------------------------------------------------------ augmentation
 
 def test_augment_on_off_and_center_crop():

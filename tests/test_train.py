@@ -193,9 +193,11 @@ def test_default_mjx_data_path_generates_caches_and_trains(tmp_path, jax_cache_e
   assert os.stat(demo_dir / "COMPLETE").st_mtime_ns == stamp  # reused, not regenerated
 
 
-def test_the_early_batch_spec_is_the_real_batch(tiny_dataset):
+@pytest.mark.parametrize("target_loss_weight", [0.0, 1.0])
+def test_the_early_batch_spec_is_the_real_batch(tiny_dataset, target_loss_weight):
   """train_startup.batch_spec (what the step is compiled for during the demos) has the shapes and
-  dtypes of the batch the training loop feeds it: a drift would silently cost the saved compile."""
+  dtypes of the batch the training loop feeds it: a drift would silently cost the saved compile.
+  With the target loss both carry the grasp target; without it neither does (the step as before)."""
   sys.path.insert(0, str(REPO))
   from configs import libero
   from ddvla_jax import text, train_startup
@@ -203,14 +205,16 @@ def test_the_early_batch_spec_is_the_real_batch(tiny_dataset):
   from ddvla_jax.data import pipeline
   from ddvla_jax.tokenizer import ActionTokenizer
   cfg = libero.get_config("tiny")
+  cfg.objective.target_loss_weight = target_loss_weight
   it = pipeline.make_iterator(str(tiny_dataset), horizon=cfg.model.horizon, batch_size=4, image_size=32, seed=0)
   codec = ActionTokenizer.from_stats(it.stats["action"]["q01"], it.stats["action"]["q99"])
   tok = train_lib._build_text_tokenizer(cfg, it.instructions)
   model_config = train_lib.build_model_config(cfg, tok, it.instructions, codec)
   ids, valid = text.encode_prompts(tok, it.instructions, model_config.max_prompt_len,
                                    template=cfg.model.prompt_template)
-  real = train_lib._device_batch(next(it), ids, valid, model_config.num_views, codec)
+  real = train_lib._device_batch(next(it), ids, valid, model_config.num_views, codec, target=model_config.target_head)
   spec = train_startup.batch_spec(4, model_config, codec)
+  assert model_config.target_head == (target_loss_weight > 0) and ("target" in spec) == model_config.target_head
   assert {k: (np.shape(v), np.asarray(v).dtype) for k, v in real.items()} == {
       k: (x.shape, x.dtype) for k, x in spec.items()}
 

@@ -31,14 +31,15 @@ def _init(cfg):
   return jax.jit(lambda r: nn.unbox(vla_lib.init_params(cfg, r)))(jax.random.key(0))
 
 
-def _setup(objective="diffusion", lr=3e-3, steps=200, attention="prefix_causal_actions_bidirectional"):
+def _setup(objective="diffusion", lr=3e-3, steps=200, attention="prefix_causal_actions_bidirectional",
+           target_loss_weight=0.0):
   cfg = vla_lib.VLAConfig(llm=llama_lib.LlamaConfig.tiny(), vision=(), num_views=1, proprio_dim=0,
                           horizon=H, max_prompt_len=PROMPT,
-                          attention=ts.model_attention(objective, attention))
+                          attention=ts.model_attention(objective, attention), target_head=target_loss_weight > 0)
   model = vla_lib.VLA(cfg)
   params = jax.tree_util.tree_map(jnp.array, _init(cfg))  # fresh buffers: the step donates its state
   tok = ActionTokenizer.from_stats(-np.ones(7), np.ones(7))
-  ocfg = ts.ObjectiveConfig(objective=objective)
+  ocfg = ts.ObjectiveConfig(objective=objective, target_loss_weight=target_loss_weight)
   opt = ts.OptimizerConfig(learning_rate=lr, warmup_steps=20, total_steps=steps, b2=0.99)
   state = ts.TrainState.create(params, ts.make_optimizer(opt))
   step = ts.make_train_step(ts.vla_apply_fn(model), tok, ocfg, ts.lr_schedule(opt))
@@ -281,3 +282,54 @@ def test_label_sigma_needs_k_bin_targets():
     ts.ObjectiveConfig(objective=objective)
   for objective in ("diffusion", "parallel", "ar"):
     ts.ObjectiveConfig(objective=objective, label_sigma=2.0)
+
+
+def test_target_loss_learns_where_the_prompt_says_and_skips_samples_without_a_grasp():
+  """A target head trained on a target that the prompt alone decides (each task its own x, y, z) fits
+  it; samples marked target_valid=False carry a huge target that would dominate the loss if counted.
+  Off by default: no target metrics, no head."""
+  prompts, actions = _task()
+  targets = np.random.default_rng(2).uniform(-1, 1, size=(NUM_TASKS, 3)).astype(np.float32)
+  valid = np.arange(NUM_TASKS) % 4 != 3
+  targets[~valid] = 1e3
+  cfg, model, tok, state, step = _setup(steps=150, target_loss_weight=1.0)
+  assert "target_out" in state.params
+  rng = np.random.default_rng(1)
+  hist = []
+  for i in range(150):
+    idx = rng.integers(0, NUM_TASKS, size=32)
+    batch = dict(_batch(prompts, actions, idx), target=jnp.asarray(targets[idx]), target_valid=jnp.asarray(valid[idx]))
+    state, m = step(state, batch, jax.random.key(i))
+    hist.append({k: float(v) for k, v in m.items()})
+  first, last = np.mean([h["target_loss"] for h in hist[:5]]), np.mean([h["target_loss"] for h in hist[-10:]])
+  assert first > 0.3 and last < 0.1 * first, (first, last)
+  assert 0.6 < np.mean([h["target_valid"] for h in hist]) < 0.9      # 6 of 8 tasks have a grasp
+  _, _, _, state0, step0 = _setup(steps=5)
+  _, m0 = step0(state0, _batch(prompts, actions, np.arange(8)), jax.random.key(0))
+  assert "target_loss" not in m0 and "target_out" not in state0.params
+  with pytest.raises(ValueError, match="target_loss_weight"):
+    ts.ObjectiveConfig(target_loss_weight=-1.0)
+
+
+def test_the_target_head_reads_the_prompts_last_token_and_never_the_action_block():
+  cfg, model, _, state, _ = _setup(target_loss_weight=1.0)
+  prompts, _ = _task()
+  b = 4
+  ids = jnp.asarray(prompts[:b])
+  valid = jnp.asarray(np.array([[1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 0, 0], [1, 0, 0, 0]], bool))
+  acts = jax.random.randint(jax.random.key(0), (b, cfg.action_len), 0, 257)
+  base = (jnp.zeros((b, 1, 1, 1, 3), jnp.uint8), jnp.ones((b, 1), bool), jnp.zeros((b, 1)))
+  run = lambda i, v, a: model.apply({"params": state.params}, *base, i, v, a, method=vla_lib.VLA.action_and_target)
+  logits, target = run(ids, valid, acts)
+  assert target.shape == (b, 3) and target.dtype == jnp.float32
+  # The same pass's action logits are __call__'s.
+  np.testing.assert_allclose(np.asarray(logits), np.asarray(model.apply({"params": state.params}, *base, ids, valid, acts)),
+                             rtol=1e-5, atol=1e-5)
+  # Other action tokens, other ids in the padded prompt slots: the same target.
+  _, t2 = run(jnp.where(valid, ids, 7), valid, (acts + 5) % 257)
+  np.testing.assert_allclose(np.asarray(t2), np.asarray(target), rtol=1e-5, atol=1e-6)
+  # Another last valid token: another target, row by row.
+  last = valid.sum(1) - 1
+  changed = ids.at[jnp.arange(b), last].set((ids[jnp.arange(b), last] + 11) % 500)
+  _, t3 = run(changed, valid, acts)
+  assert np.all(np.abs(np.asarray(t3) - np.asarray(target)).max(1) > 1e-4)

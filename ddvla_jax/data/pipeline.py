@@ -14,6 +14,10 @@ Batches (numpy, per host):
   actions         [B, H, 7] float32         raw (the trainer tokenizes with ActionTokenizer on the stats)
   action_pad_mask [B, H] bool
   action_label_mask [B, H] bool             False where a label answers injected noise (below)
+  target          [B, 3] float32            the normalized proprio's first 3 dims (the gripper position)
+                                            at the next kept step, this one included, whose gripper
+                                            command closes after an open one: where the next grasp is
+  target_valid    [B] bool                  False when no grasp follows (target then zeros)
   instruction_ids [B] int32                 into `iterator.instructions` (strings can't go through jit)
   episode_index, step_index [B] int32       where each sample came from (kept-step index)
 
@@ -60,7 +64,7 @@ from ddvla_jax.data import stats as _stats
 from ddvla_jax.normalize import Normalizer
 from ddvla_jax.data.augment import augment, center_crop  # noqa: F401  (re-exported)
 from ddvla_jax.data.source import EpisodeSource, InMemoryEpisodes, WithPrevAction, as_source  # noqa: F401  (re-exported)
-from ddvla_jax.data.spec import IMAGE_KEYS, size_hw
+from ddvla_jax.data.spec import IMAGE_KEYS, TARGET_DIM, size_hw
 
 STATE_FORMAT = 1
 
@@ -100,6 +104,7 @@ class WindowDataset:
     self.source.preload_lowdim()
     table: dict[str, int] = {}
     self._actions, self._proprio, self._steps, self._instr, self._pushes = [], [], [], [], []
+    self._target, self._target_valid = [], []
     ep_ids, pos = [], []
     for e in range(len(self.source)):
       low = self.source.lowdim(e)
@@ -113,6 +118,9 @@ class WindowDataset:
       self._pushes.append(None if noised is None else
                           np.concatenate([[0], np.cumsum(np.asarray(noised, bool))])[steps].astype(np.int32))
       self._proprio.append(self.proprio_normalizer(np.asarray(low["state"])[steps]))
+      target, valid = next_grasp(self._actions[-1], self._proprio[-1])
+      self._target.append(target)
+      self._target_valid.append(valid)
       self._steps.append(steps)
       self._instr.append(np.array([table.setdefault(instr[t], len(table)) for t in steps], np.int32))
       ep_ids.append(np.full(len(steps), e, np.int32))
@@ -152,7 +160,24 @@ class WindowDataset:
     images = np.stack([resize_image(np.asarray(imgs[k]), self.image_size) for k in IMAGE_KEYS])
     return {"images": images, "proprio": self._proprio[e][p], "actions": actions, "action_pad_mask": mask,
             "action_label_mask": self.label_mask(e, p), "instruction_ids": self._instr[e][p],
+            "target": self._target[e][p], "target_valid": self._target_valid[e][p],
             "episode_index": np.int32(e), "step_index": np.int32(p)}
+
+
+def next_grasp(actions: np.ndarray, proprio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Per step of one episode, where the gripper next closes: (`[T, 3]` float32, the first 3 dims of
+  `proprio` at the next step t' >= t whose gripper command (the last action dim, > 0 = close) follows an
+  open one, or an episode's first step when it starts closed; `[T]` bool, whether such a step exists).
+  actions [T, 7], proprio [T, P >= 3] (normalized, so the targets share the state's scale)."""
+  closed = np.asarray(actions)[:, -1] > 0
+  onsets = np.nonzero(closed & ~np.concatenate([[False], closed[:-1]]))[0]
+  k = np.searchsorted(onsets, np.arange(len(closed)))
+  valid = k < len(onsets)
+  if not len(onsets):
+    return np.zeros((len(closed), TARGET_DIM), np.float32), valid
+  at = onsets[np.minimum(k, len(onsets) - 1)]
+  target = np.where(valid[:, None], np.asarray(proprio, np.float32)[at, :TARGET_DIM], 0.0)
+  return target.astype(np.float32), valid
 
 
 def _collate(samples: list[dict]) -> dict:

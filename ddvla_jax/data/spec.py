@@ -29,6 +29,9 @@ IMAGE_KEYS = ("image", "wrist_image")
 STATE_DIM = 8
 ACTION_DIM = 7
 JOINT_STATE_DIM = 7
+# The grasp target a sample carries (pipeline.WindowDataset, "target"): the state's first three dims,
+# the gripper's position, at the next step where the gripper closes.
+TARGET_DIM = 3
 SPEC_NAME = "OpenVLA LIBERO RLDS"
 
 

@@ -39,12 +39,13 @@ import jax.numpy as jnp
 
 from ddvla_jax._config_io import check_keys
 from ddvla_jax import masking
+from ddvla_jax.data.spec import TARGET_DIM   # the target head's output: the next grasp's gripper position
 from ddvla_jax.models import llama as llama_lib
 from ddvla_jax.models import vit as vit_lib
 
 Array = jax.Array
 ACTION_HEADS = ("tokens", "flow")
-_OMIT_AT_DEFAULT = {"action_head": "tokens", "action_tokens": 0, "prev_action": False}
+_OMIT_AT_DEFAULT = {"action_head": "tokens", "action_tokens": 0, "prev_action": False, "target_head": False}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +68,11 @@ class VLAConfig:
   # zeros at an episode's start): a frame and a state can look alike on the way up and on the way
   # down, the last command cannot. proprio_dim counts both parts (state_dim + action_dim).
   prev_action: bool = False
+  # A linear readout of the prefix's last prompt token (it has seen the images, the proprio and the whole
+  # prompt, never the action block) that the `target_loss_weight` objective trains to say where the
+  # gripper will next close: the instruction's item, bound to what the cameras see
+  # (`evaluation.binding_probe`: a direct loss of this kind binds names that the action loss alone does not).
+  target_head: bool = False
 
   def __post_init__(self):
     if self.attention not in masking.ATTENTION_MODES:
@@ -193,6 +199,9 @@ class VLA(nn.Module):
       self.action_head = nn.Dense(
           c.num_bins, use_bias=False, dtype=dt, param_dtype=pdt,
           kernel_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("embed", "action_vocab")))
+    if c.target_head:
+      self.target_out = nn.Dense(TARGET_DIM, dtype=dt, param_dtype=pdt, kernel_init=nn.with_logical_partitioning(
+          nn.initializers.normal(0.02), ("embed", "proprio")))
 
   # --------------------------------------------------------------- prefix
   def _vision_tokens(self, images: Array, view_valid: Array) -> Array:
@@ -270,6 +279,23 @@ class VLA(nn.Module):
                     attention: Optional[str] = None, time: Optional[Array] = None) -> Array:
     """`__call__` before the head: the last layer's hidden states of the action block [B, L, d]
     (flow head: [B, H, d]). Probes read them (`evaluation.binding_probe`)."""
+    hidden, p = self._hidden(images, view_valid, proprio, prompt_ids, prompt_valid, action_tokens, attention, time)
+    return hidden[:, p:]
+
+  def action_and_target(self, images, view_valid, proprio, prompt_ids, prompt_valid, action_tokens,
+                        attention: Optional[str] = None, time: Optional[Array] = None) -> Tuple[Array, Array]:
+    """`__call__`'s output and the target head's [B, TARGET_DIM] float32, from the same pass: read at the
+    prompt's last valid token (prompts are right-padded; a prompt with no valid token reads the slot
+    before the prompt)."""
+    if not self.config.target_head:
+      raise ValueError("action_and_target needs VLAConfig.target_head=True")
+    hidden, p = self._hidden(images, view_valid, proprio, prompt_ids, prompt_valid, action_tokens, attention, time)
+    last = p - prompt_ids.shape[1] + jnp.sum(prompt_valid.astype(jnp.int32), axis=1) - 1     # [B]
+    read = jnp.take_along_axis(hidden, last[:, None, None], axis=1)[:, 0]                    # [B, d]
+    return self._head(hidden[:, p:]), self.target_out(read).astype(jnp.float32)
+
+  def _hidden(self, images, view_valid, proprio, prompt_ids, prompt_valid, action_tokens, attention, time):
+    """The last layer's hidden states of the whole sequence [B, P + L, d], and the prefix length P."""
     c = self.config
     mode = attention or c.attention
     pre, pre_valid = self._prefix_embeddings(images, view_valid, proprio, prompt_ids, prompt_valid)
@@ -281,7 +307,7 @@ class VLA(nn.Module):
     positions = jnp.maximum(jnp.cumsum(valid, axis=1) - 1, 0).astype(jnp.int32)
     mask = masking.attention_mask(seg, valid, mode)
     hidden, _, _ = self.llm(inputs_embeds=x, positions=positions, attn_mask=mask, return_logits=False)
-    return hidden[:, p:]
+    return hidden, p
 
   def prefix(self, images, view_valid, proprio, prompt_ids, prompt_valid):
     """Runs the prefix once and returns the decoding state.
@@ -365,7 +391,9 @@ def init_params(config: VLAConfig, rng: Array, batch_size: int = 1):
   model = VLA(config)
   dummy = dummy_inputs(config, batch_size)
   time = jnp.zeros((batch_size,), jnp.float32) if config.action_head == "flow" else None
-  return model.init(rng, *dummy, time=time)["params"]
+  # (through action_and_target when the target head exists: `__call__` alone would not create its params)
+  method = VLA.action_and_target if config.target_head else None
+  return model.init(rng, *dummy, time=time, method=method)["params"]
 
 
 def dummy_inputs(config: VLAConfig, batch_size: int = 1):
