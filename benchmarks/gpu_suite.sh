@@ -186,7 +186,7 @@ case "$PART" in
     step 150 train python3 benchmarks/train_throughput.py --configs small \
       --out "$OUT/train_throughput.json" --md "$OUT/train_throughput.md" ;;
   probe)  # the object binding probe (ddvla_jax/evaluation/binding_probe.py) at CONFIG's size, default small / 128 px
-    step 330 binding_probe python3 -m ddvla_jax.evaluation.binding_probe --config=configs/mjx.py:"${CONFIG:-small}" \
+    step 450 binding_probe python3 -m ddvla_jax.evaluation.binding_probe --config=configs/mjx.py:"${CONFIG:-small}" \
       --out="$OUT/probe" --steps="${PROBE_STEPS:-2000}" --lr="${PROBE_LR:-1e-3}" --eval_every=100 ${PROBE_ARGS:-} ;;
   expert)
     for s in long goal spatial object; do
