@@ -109,7 +109,9 @@ from ddvla_jax.benchmarking import load_by_phase
 out, wd, t0, t1, t2, run = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:6]), sys.argv[6]
 rows = [json.loads(l) for l in open(f"{out}/train_metrics.jsonl")]
 dev = jax.devices()[0]  # the machine that trained (this script runs where train ran)
-figures.loss_curve(rows, f"{out}/loss_curve.png", title=f"{run}, {rows[-1]['step']} steps, " + ("cpu" if dev.platform == "cpu" else f"{dev.platform}: {dev.device_kind}"))
+# (a run with the target loss gets its panel too: its fall is the item binding, docs/design.md)
+keys = ("loss", "masked_token_accuracy") + (("target_loss",) if "target_loss" in rows[-1] else ())
+figures.loss_curve(rows, f"{out}/loss_curve.png", keys=keys, title=f"{run}, {rows[-1]['step']} steps, " + ("cpu" if dev.platform == "cpu" else f"{dev.platform}: {dev.device_kind}"))
 load = load_by_phase(f"{out}/loadavg.txt", {"train": (t0, t1), "eval": (t1, t2)})  # was the machine shared?
 json.dump({"train_wall_s": t1 - t0, "eval_wall_s": t2 - t1, "final": rows[-1], "cpu_count": os.cpu_count(),
            "load_1min": load}, open(f"{out}/timing.json", "w"), indent=2)
