@@ -83,6 +83,8 @@ SEED_STRIDE = 7919   # init seed of the k-th table of 50 inits beyond the first:
 def table_seeds(rng_seed: int, n_tables: int) -> tuple:
   """Init-table seeds of the first `n_tables` tables of 50 inits that demos seeded `rng_seed` draw from."""
   return tuple(rng_seed + SEED_STRIDE * k for k in range(n_tables))
+
+
 # Recorded frame bytes per expert batch (the host holds about twice this while a batch is cut into episodes).
 # On a GPU one control step costs about the same at 50 envs as at 500 (env_throughput: 4822 steps/s at
 # B = 64, 24101 at B = 512, H100), so a suite's tasks share batches; on a CPU the cost is per env, and the
