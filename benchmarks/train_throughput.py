@@ -168,10 +168,7 @@ def run_one(name: str, per_device_batch: int, args, mesh, peak) -> dict:
     def call():
       box[0] = one(box[0])
       return box[0].step
-    try:
-      row["profile"] = profiling.profile(call, (), args.profile_calls)
-    except Exception as e:  # noqa: BLE001  (no profiler on this install: the timing still stands)
-      row["profile_error"] = bench.error_text(e)
+    row.update(bench.profile_fields(call, (), args.profile_calls))
     state = box[0]
   del state, exe
   return row

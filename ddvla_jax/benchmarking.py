@@ -214,6 +214,16 @@ def error_text(err: BaseException, limit: int = 500) -> str:
   return f"{type(err).__name__}: {str(err)[:limit]}"
 
 
+def profile_fields(fn, args, calls: int) -> dict:
+  """{"profile": `profiling.profile(fn, args, calls)`} for a benchmark row, or {"profile_error": ...} when
+  tracing fails (no profiler on this install): the row's timing stands either way."""
+  from ddvla_jax import profiling
+  try:
+    return {"profile": profiling.profile(fn, args, calls)}
+  except Exception as e:  # noqa: BLE001
+    return {"profile_error": error_text(e)}
+
+
 # ----------------------------------------------------------------------------- output
 
 def load_by_phase(path: str, phases: Dict[str, Tuple[float, float]]) -> Dict[str, Dict[str, float]]:
@@ -409,11 +419,7 @@ def measure_variants(cfg, params, variants: Sequence[str], batch: int, steps: in
       except Exception as e:  # noqa: BLE001  (e.g. OOM at a large batch: keep the other rows)
         err = e
       if profile_calls and err is None:
-        from ddvla_jax import profiling
-        try:
-          row["profile"] = profiling.profile(fn, args, profile_calls)
-        except Exception as e:  # noqa: BLE001  (no profiler on this install: the timing still stands)
-          row["profile_error"] = error_text(e)
+        row.update(profile_fields(fn, args, profile_calls))
     if err is not None:
       row["error"] = error_text(err)
     del calls[job], policies[job], policy, fn, args  # free the executable before the next timing
